@@ -1,0 +1,126 @@
+"""The annotated-clip schema: TensorDict keys, and the per-sample layout the learned modules consume.
+
+Store rows (one per demo step, see DESIGN.md):
+    ("obs", "pixels")      V×3×H×W uint8, upright
+    ("obs", "proprio")     P float32
+    ("obs", "sim_state")   S float64, flattened MuJoCo state (absent for plain videos)
+    ("flow", "points")     V×L×K×2 float32, pixel units (u right, v down), points[:, 0] = grid
+    ("flow", "visible")    V×L×K bool
+    "language_instruction" str (NonTensor), "task_index" int64, "language_embedding" E float32
+    "action" 7 float32, "action_mask" bool (False for action-free videos)
+    "episode", "step" int64, ("next", "done"), "success" bool
+
+Model samples (one per current frame t, built from a clip by ``flip_rl.data.clips``):
+    ("history", "pixels")  B×h×V×3×H×W uint8    frames t-h+1 .. t (padded with frame 0 at the start)
+    ("history", "proprio") B×h×P float32
+    ("flow", "points")     B×V×L×K×2 float32    tracks of frame t's grid over frames t .. t+L-1
+    ("flow", "visible")    B×V×L×K bool
+    ("future", "pixels")   B×F×V×3×H×W uint8    frames t+1 .. t+F (padded with the last frame), F >= L
+    "language_embedding"   B×E float32
+    "action"               B×Ta×7 float32       actions at t .. t+Ta-1, "action_mask" B×Ta bool
+    "task_index"           B int64
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDict
+
+PIXELS = ("obs", "pixels")
+PROPRIO = ("obs", "proprio")
+SIM_STATE = ("obs", "sim_state")
+FLOW_POINTS = ("flow", "points")
+FLOW_VISIBLE = ("flow", "visible")
+LANGUAGE = "language_instruction"
+LANGUAGE_EMBEDDING = "language_embedding"
+TASK_INDEX = "task_index"
+ACTION = "action"
+ACTION_MASK = "action_mask"
+EPISODE = "episode"
+STEP = "step"
+DONE = ("next", "done")
+SUCCESS = "success"
+
+HISTORY_PIXELS = ("history", "pixels")
+HISTORY_PROPRIO = ("history", "proprio")
+FUTURE_PIXELS = ("future", "pixels")
+
+ACTION_DIM = 7
+
+
+def grid_points(grid: int, height: int, width: int) -> torch.Tensor:
+    """Uniform grid×grid query points at cell centres, pixel units (u, v) → (grid·grid)×2, row-major."""
+    us = (torch.arange(grid, dtype=torch.float32) + 0.5) * (width / grid)
+    vs = (torch.arange(grid, dtype=torch.float32) + 0.5) * (height / grid)
+    v, u = torch.meshgrid(vs, us, indexing="ij")
+    return torch.stack([u.flatten(), v.flatten()], dim=-1)
+
+
+def make_synthetic_sample(
+    batch_size: int = 4,
+    *,
+    history: int = 2,
+    horizon: int = 4,
+    future: int | None = None,
+    views: int = 1,
+    image_size: int = 32,
+    grid: int = 4,
+    embedding_dim: int = 16,
+    proprio_dim: int = 9,
+    action_horizon: int = 4,
+    num_tasks: int = 2,
+    generator: torch.Generator | None = None,
+) -> TensorDict:
+    """A batch of model samples (layout above) of a bright square moving over a dark background.
+
+    The square moves with a per-sample constant velocity (pixels/frame); the flow of grid points on the
+    square follows it, background points stay still. Language embeddings are one random vector per task.
+    Used by tests and benchmarks of every module, so they can learn something real without LIBERO.
+    """
+    g = generator if generator is not None else torch.Generator().manual_seed(0)
+    future = horizon if future is None else future
+    b, h, f, s = batch_size, history, future, image_size
+    total = h + f
+    side = max(4, s // 4)
+    start = torch.rand(b, 2, generator=g) * (s - side - 8) + 4
+    vel = (torch.rand(b, 2, generator=g) * 2 - 1) * (s / (4.0 * max(total, 1)))
+    times = torch.arange(total, dtype=torch.float32) - (h - 1)  # 0 at the current frame t
+    corners = start[:, None, :] + vel[:, None, :] * times[None, :, None]  # B×T×2 (u, v) of the top-left
+    ys = torch.arange(s, dtype=torch.float32) + 0.5
+    inside_u = (ys[None, None, :] >= corners[..., 0:1]) & (ys[None, None, :] < corners[..., 0:1] + side)
+    inside_v = (ys[None, None, :] >= corners[..., 1:2]) & (ys[None, None, :] < corners[..., 1:2] + side)
+    mask = inside_v[..., :, None] & inside_u[..., None, :]  # B×T×H×W
+    colors = torch.randint(128, 256, (b, 3), generator=g).to(torch.uint8)
+    frames = torch.full((b, total, 3, s, s), 20, dtype=torch.uint8)
+    frames = torch.where(mask[:, :, None], colors[:, None, :, None, None], frames)
+    frames = frames[:, :, None].expand(b, total, views, 3, s, s).clone()
+
+    grid_uv = grid_points(grid, s, s)  # K×2
+    c0 = corners[:, h - 1]  # B×2
+    on_square = ((grid_uv[None] >= c0[:, None]) & (grid_uv[None] < c0[:, None] + side)).all(-1)  # B×K
+    steps = torch.arange(horizon, dtype=torch.float32)
+    motion = vel[:, None, None, :] * steps[None, :, None, None]  # B×L×1×2
+    points = grid_uv[None, None] + motion * on_square[:, None, :, None]  # B×L×K×2
+    points = points[:, None].expand(b, views, horizon, grid * grid, 2).clone()
+    visible = ((points >= 0) & (points < s)).all(-1)
+
+    task = torch.randint(num_tasks, (b,), generator=g)
+    table = torch.randn(num_tasks, embedding_dim, generator=g)
+    table = table / table.norm(dim=-1, keepdim=True)
+    action = torch.zeros(b, action_horizon, ACTION_DIM)
+    action[..., :2] = (vel / (vel.norm(dim=-1, keepdim=True) + 1e-6))[:, None]
+    proprio = torch.randn(b, h, proprio_dim, generator=g)
+    return TensorDict(
+        {
+            HISTORY_PIXELS: frames[:, :h],
+            HISTORY_PROPRIO: proprio,
+            FUTURE_PIXELS: frames[:, h:],
+            FLOW_POINTS: points,
+            FLOW_VISIBLE: visible,
+            LANGUAGE_EMBEDDING: table[task],
+            ACTION: action,
+            ACTION_MASK: torch.ones(b, action_horizon, dtype=torch.bool),
+            TASK_INDEX: task,
+        },
+        batch_size=[b],
+    )

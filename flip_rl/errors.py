@@ -1,0 +1,7 @@
+"""Error types for bad input: each message names the input and what was expected."""
+
+from __future__ import annotations
+
+
+class InputError(ValueError):
+    """A user-supplied input (file, path, tensor, config value) is not what flip_rl expects."""

@@ -1,0 +1,224 @@
+"""One training loop for every module: AdamW, EMA, grad clipping, checkpoints, TorchRL logger, resume.
+
+The loop is deliberately explicit (as TorchRL's sota recipes): sample a batch, call the LossModule,
+sum its ``loss_*`` terms, step, update the EMA, log, validate, checkpoint. A non-finite loss term stops
+training with an error naming the step and the term; the last good checkpoint stays on disk.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import time
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from tqdm.auto import tqdm
+
+from flip_rl.trainers.checkpoint import CheckpointManager
+
+
+class NonFiniteLossError(FloatingPointError):
+    """A loss term became NaN or infinite."""
+
+
+@dataclass
+class TrainConfig:
+    """Optimisation settings shared by every module's training."""
+
+    steps: int = 500
+    batch_size: int = 16
+    lr: float = 1e-4
+    weight_decay: float = 0.0
+    betas: tuple[float, float] = (0.9, 0.999)
+    grad_clip: float = 1.0
+    ema_decay: float = 0.999
+    warmup_steps: int = 0
+    log_every: int = 10
+    ckpt_every: int = 200
+    val_every: int = 0  # 0: validate only at the end
+    keep_checkpoints: int = 2
+    device: str = "cpu"
+    amp_dtype: str | None = None  # e.g. "bfloat16" (autocast on GPU)
+    compile: bool = False
+    seed: int = 0
+    logger: str = "csv"  # csv | tensorboard | wandb | "" (none)
+
+
+def total_loss(losses: TensorDictBase) -> torch.Tensor:
+    """Sum of the ``loss_*`` entries of a LossModule's output."""
+    terms = [v for k, v in losses.items() if isinstance(k, str) and k.startswith("loss_")]
+    if not terms:
+        raise ValueError(f"loss module returned no 'loss_*' terms (keys: {list(losses.keys())})")
+    return sum(t.sum() for t in terms)
+
+
+def check_finite(losses: TensorDictBase, step: int, ckpt_hint: str) -> None:
+    """Raise :class:`NonFiniteLossError` naming the first non-finite ``loss_*`` term."""
+    for k, v in losses.items():
+        if isinstance(k, str) and k.startswith("loss_") and not torch.isfinite(v).all():
+            raise NonFiniteLossError(
+                f"step {step}: loss term {k!r} is {v.detach().float().mean().item()}; training stopped. "
+                f"Last good checkpoint: {ckpt_hint}"
+            )
+
+
+class Trainer:
+    """Trains ``model`` by minimising ``loss_module(batch)``, batches from ``sample_batch(batch_size)``.
+
+    Args:
+        name: short name of the module (log and checkpoint sub-directory).
+        model: the network to optimise, average (EMA) and checkpoint.
+        loss_module: a TorchRL ``LossModule`` (or any nn.Module) mapping a batch to ``loss_*`` terms.
+        sample_batch: callable returning a TensorDict batch of the given size.
+        cfg: :class:`TrainConfig`.
+        run_dir: checkpoints go to ``run_dir/ckpt``, logs to ``run_dir/logs``.
+        config: the module's architecture config (saved with checkpoints, checked on resume).
+        validate: optional callable(ema_model) → dict of metrics, run every ``val_every`` steps and at the end.
+    """
+
+    def __init__(
+        self,
+        name: str,
+        model: nn.Module,
+        loss_module: nn.Module,
+        sample_batch: Callable[[int], TensorDictBase],
+        cfg: TrainConfig,
+        run_dir: str | Path,
+        config: Mapping[str, Any] | None = None,
+        validate: Callable[[nn.Module], Mapping[str, float]] | None = None,
+        progress: bool = True,
+    ):
+        self.name = name
+        self.cfg = cfg
+        self.device = torch.device(cfg.device)
+        self.model = model.to(self.device)
+        self.loss_module = loss_module.to(self.device)
+        self.sample_batch = sample_batch
+        self.validate = validate
+        self.progress = progress
+        self.run_dir = Path(run_dir)
+        params = [p for p in self.loss_module.parameters() if p.requires_grad]
+        self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=cfg.betas)
+        self.ema = AveragedModel(
+            self.model, multi_avg_fn=get_ema_multi_avg_fn(cfg.ema_decay), use_buffers=True
+        )
+        self.ckpt = CheckpointManager(
+            self.run_dir / "ckpt", config=dict(config or {}), keep=cfg.keep_checkpoints
+        )
+        self.step = 0
+        self.logger = None
+        if cfg.logger:
+            from torchrl.record.loggers import get_logger
+
+            self.logger = get_logger(cfg.logger, logger_name=str(self.run_dir / "logs"), experiment_name=name)
+        self._loss_fn = torch.compile(self.loss_module) if cfg.compile else self.loss_module
+
+    # -- checkpoints -------------------------------------------------------------------------------
+    def _objects(self) -> dict[str, nn.Module]:
+        return {"model": self.model, "ema": self.ema.module}
+
+    def save(self) -> Path:
+        return self.ckpt.save(
+            self.step, self._objects(), {"optim": self.optimizer}, extra={"name": self.name}
+        )
+
+    def resume(self) -> bool:
+        """Load the latest checkpoint in ``run_dir/ckpt`` if any; returns whether one was loaded."""
+        if self.ckpt.latest() is None:
+            return False
+        meta = self.ckpt.load(self._objects(), {"optim": self.optimizer}, map_location=self.device)
+        self.step = int(meta["step"])
+        return True
+
+    # -- loop --------------------------------------------------------------------------------------
+    def _lr(self) -> float:
+        if self.cfg.warmup_steps and self.step < self.cfg.warmup_steps:
+            return self.cfg.lr * (self.step + 1) / self.cfg.warmup_steps
+        return self.cfg.lr
+
+    def _autocast(self):
+        if self.cfg.amp_dtype:
+            return torch.autocast(self.device.type, dtype=getattr(torch, self.cfg.amp_dtype))
+        return torch.autocast(self.device.type, enabled=False)
+
+    def train_step(self, batch: TensorDictBase) -> dict[str, float]:
+        self.loss_module.train()
+        for group in self.optimizer.param_groups:
+            group["lr"] = self._lr()
+        with self._autocast():
+            losses = self._loss_fn(batch.to(self.device))
+        last = self.ckpt.latest()
+        check_finite(losses, self.step, str(last) if last else "none yet")
+        loss = total_loss(losses)
+        self.optimizer.zero_grad(set_to_none=True)
+        loss.backward()
+        grad_norm = torch.nn.utils.clip_grad_norm_(
+            [p for g in self.optimizer.param_groups for p in g["params"]], self.cfg.grad_clip or float("inf")
+        )
+        self.optimizer.step()
+        self.ema.update_parameters(self.model)
+        out = {k: float(v.detach().float().mean()) for k, v in losses.items() if v.numel() > 0}
+        out["loss"] = float(loss.detach())
+        out["grad_norm"] = float(grad_norm)
+        return out
+
+    def log(self, metrics: Mapping[str, float], prefix: str = "train") -> None:
+        if self.logger is None:
+            return
+        for k, v in metrics.items():
+            self.logger.log_scalar(f"{prefix}/{k}", float(v), step=self.step)
+
+    def run_validation(self) -> dict[str, float]:
+        if self.validate is None:
+            return {}
+        self.ema.module.eval()
+        with torch.no_grad():
+            metrics = dict(self.validate(self.ema.module))
+        self.log(metrics, prefix="val")
+        return metrics
+
+    def train(self, resume: bool = True) -> dict[str, Any]:
+        """Run to ``cfg.steps`` (continuing from the latest checkpoint when ``resume``); returns a summary."""
+        if resume:
+            self.resume()
+        torch.manual_seed(self.cfg.seed + self.step)
+        start_step, t0 = self.step, time.perf_counter()
+        history: list[dict[str, float]] = []
+        bar = tqdm(
+            total=self.cfg.steps, initial=self.step, desc=f"train {self.name}", disable=not self.progress
+        )
+        val: dict[str, float] = {}
+        while self.step < self.cfg.steps:
+            batch = self.sample_batch(self.cfg.batch_size)
+            metrics = self.train_step(batch)
+            self.step += 1
+            history.append(metrics)
+            bar.update(1)
+            if self.step % self.cfg.log_every == 0 or self.step == self.cfg.steps:
+                self.log(metrics)
+                bar.set_postfix(loss=f"{metrics['loss']:.4f}")
+            if self.cfg.val_every and self.step % self.cfg.val_every == 0 and self.step < self.cfg.steps:
+                val = self.run_validation()
+            if self.step % self.cfg.ckpt_every == 0 and self.step < self.cfg.steps:
+                self.save()
+        bar.close()
+        if self.step > start_step or self.ckpt.latest() is None:
+            self.save()
+        val = self.run_validation() or val
+        return {
+            "name": self.name,
+            "steps": self.step,
+            "steps_this_run": self.step - start_step,
+            "seconds": time.perf_counter() - t0,
+            "first_loss": history[0]["loss"] if history else None,
+            "last_loss": history[-1]["loss"] if history else None,
+            "history": history,
+            "val": val,
+            "config": dataclasses.asdict(self.cfg),
+        }
