@@ -1,0 +1,1 @@
+"""Scripted experts for LIBERO tasks (privileged state + OSC_POSE)."""
