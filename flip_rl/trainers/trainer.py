@@ -1,5 +1,9 @@
 """One training loop for every module: AdamW, EMA, grad clipping, checkpoints, TorchRL logger, resume.
 
+Under ``torchrun`` the loss module is wrapped in DistributedDataParallel (gloo on CPU, nccl on GPU):
+each rank draws ``batch_size // world_size`` samples itself (the sampler is then called as
+``sample_batch(n, rank)``), gradients are averaged, and only rank 0 logs, validates and writes checkpoints.
+
 The loop is deliberately explicit (as TorchRL's sota recipes): sample a batch, call the LossModule,
 sum its ``loss_*`` terms, step, update the EMA, log, validate, checkpoint. A non-finite loss term stops
 training with an error naming the step and the term; the last good checkpoint stays on disk.
@@ -21,6 +25,7 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm.auto import tqdm
 
 from flip_rl.trainers.checkpoint import CheckpointManager
+from flip_rl.trainers.distributed import barrier, init_distributed
 
 
 class NonFiniteLossError(FloatingPointError):
@@ -75,7 +80,7 @@ class Trainer:
         name: short name of the module (log and checkpoint sub-directory).
         model: the network to optimise, average (EMA) and checkpoint.
         loss_module: a TorchRL ``LossModule`` (or any nn.Module) mapping a batch to ``loss_*`` terms.
-        sample_batch: callable returning a TensorDict batch of the given size.
+        sample_batch: callable ``(batch_size)`` returning a TensorDict batch; under torchrun ``(batch_size, rank)``.
         cfg: :class:`TrainConfig`.
         run_dir: checkpoints go to ``run_dir/ckpt``, logs to ``run_dir/logs``.
         config: the module's architecture config (saved with checkpoints, checked on resume).
@@ -96,12 +101,17 @@ class Trainer:
     ):
         self.name = name
         self.cfg = cfg
-        self.device = torch.device(cfg.device)
+        self.rank, self.world_size, self.device = init_distributed(cfg.device)
+        if cfg.batch_size % self.world_size:
+            raise ValueError(
+                f"batch_size={cfg.batch_size} must be divisible by the number of processes ({self.world_size})"
+            )
+        self.local_batch_size = cfg.batch_size // self.world_size
         self.model = model.to(self.device)
         self.loss_module = loss_module.to(self.device)
         self.sample_batch = sample_batch
         self.validate = validate
-        self.progress = progress
+        self.progress = progress and self.rank == 0
         self.run_dir = Path(run_dir)
         params = [p for p in self.loss_module.parameters() if p.requires_grad]
         self.optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay, betas=cfg.betas)
@@ -113,20 +123,32 @@ class Trainer:
         )
         self.step = 0
         self.logger = None
-        if cfg.logger:
+        if cfg.logger and self.rank == 0:
             from torchrl.record.loggers import get_logger
 
             self.logger = get_logger(cfg.logger, logger_name=str(self.run_dir / "logs"), experiment_name=name)
-        self._loss_fn = torch.compile(self.loss_module) if cfg.compile else self.loss_module
+        self._loss_fn = self.loss_module
+        if self.world_size > 1:
+            from torch.nn.parallel import DistributedDataParallel
+
+            ids = [self.device.index] if self.device.type == "cuda" else None
+            self._loss_fn = DistributedDataParallel(self.loss_module, device_ids=ids)
+        if cfg.compile:
+            self._loss_fn = torch.compile(self._loss_fn)
 
     # -- checkpoints -------------------------------------------------------------------------------
     def _objects(self) -> dict[str, nn.Module]:
         return {"model": self.model, "ema": self.ema.module}
 
-    def save(self) -> Path:
-        return self.ckpt.save(
-            self.step, self._objects(), {"optim": self.optimizer}, extra={"name": self.name}
-        )
+    def save(self) -> Path | None:
+        """Write a checkpoint (rank 0 only; the other ranks wait for it)."""
+        path = None
+        if self.rank == 0:
+            path = self.ckpt.save(
+                self.step, self._objects(), {"optim": self.optimizer}, extra={"name": self.name}
+            )
+        barrier()
+        return path
 
     def resume(self) -> bool:
         """Load the latest checkpoint in ``run_dir/ckpt`` if any; returns whether one was loaded."""
@@ -137,6 +159,11 @@ class Trainer:
         return True
 
     # -- loop --------------------------------------------------------------------------------------
+    def _sample(self) -> TensorDictBase:
+        if self.world_size > 1:
+            return self.sample_batch(self.local_batch_size, self.rank)
+        return self.sample_batch(self.local_batch_size)
+
     def _lr(self) -> float:
         if self.cfg.warmup_steps and self.step < self.cfg.warmup_steps:
             return self.cfg.lr * (self.step + 1) / self.cfg.warmup_steps
@@ -175,7 +202,7 @@ class Trainer:
             self.logger.log_scalar(f"{prefix}/{k}", float(v), step=self.step)
 
     def run_validation(self) -> dict[str, float]:
-        if self.validate is None:
+        if self.validate is None or self.rank != 0:
             return {}
         self.ema.module.eval()
         with torch.no_grad():
@@ -187,7 +214,7 @@ class Trainer:
         """Run to ``cfg.steps`` (continuing from the latest checkpoint when ``resume``); returns a summary."""
         if resume:
             self.resume()
-        torch.manual_seed(self.cfg.seed + self.step)
+        torch.manual_seed(self.cfg.seed + self.step + 1000 * self.rank)
         start_step, t0 = self.step, time.perf_counter()
         history: list[dict[str, float]] = []
         bar = tqdm(
@@ -195,7 +222,7 @@ class Trainer:
         )
         val: dict[str, float] = {}
         while self.step < self.cfg.steps:
-            batch = self.sample_batch(self.cfg.batch_size)
+            batch = self._sample()
             metrics = self.train_step(batch)
             self.step += 1
             history.append(metrics)

@@ -3,7 +3,7 @@ import torch
 from tensordict import TensorDict
 from torch import nn
 
-from flip_rl.trainers.trainer import NonFiniteLossError, Trainer, TrainConfig
+from flip_rl.trainers.trainer import NonFiniteLossError, TrainConfig, Trainer
 
 
 class _RegressionLoss(nn.Module):
@@ -34,8 +34,9 @@ def _cfg(**kw):
 
 def test_trainer_learns_logs_and_checkpoints(tmp_path):
     model = nn.Linear(3, 1)
-    trainer = Trainer("reg", model, _RegressionLoss(model), _sampler, _cfg(), tmp_path, config={"d": 3},
-                      progress=False)
+    trainer = Trainer(
+        "reg", model, _RegressionLoss(model), _sampler, _cfg(), tmp_path, config={"d": 3}, progress=False
+    )
     out = trainer.train()
     assert out["steps"] == 60
     assert out["last_loss"] < 0.1 * out["first_loss"]
@@ -55,8 +56,9 @@ def test_trainer_resumes_step_count(tmp_path):
 
 def test_nan_loss_stops_with_step_and_term(tmp_path):
     model = nn.Linear(3, 1)
-    trainer = Trainer("reg", model, _RegressionLoss(model, nan_at=25), _sampler, _cfg(), tmp_path,
-                      progress=False)
+    trainer = Trainer(
+        "reg", model, _RegressionLoss(model, nan_at=25), _sampler, _cfg(), tmp_path, progress=False
+    )
     with pytest.raises(NonFiniteLossError, match=r"step 24: loss term 'loss_mse'.*step_00000020"):
         trainer.train()
     assert (tmp_path / "ckpt" / "latest").read_text() == "step_00000020"
