@@ -18,7 +18,9 @@ from flip_rl.errors import InputError
 def _config(args: argparse.Namespace):
     cfg = load_config(args.preset, list(args.overrides))
     if args.store is not None and not Path(args.store).exists():
-        raise InputError(f"--store {args.store}: no such clip store (expected a directory made by `flip-rl annotate`)")
+        raise InputError(
+            f"--store {args.store}: no such clip store (expected a directory made by `flip-rl annotate`)"
+        )
     return cfg
 
 
