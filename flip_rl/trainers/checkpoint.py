@@ -62,6 +62,13 @@ class CheckpointManager:
         self.config = dict(config or {})
         self.keep = keep
 
+    def clean_incomplete(self) -> list[Path]:
+        """Remove temporary directories left by a checkpoint write that was killed; returns them."""
+        stale = [p for p in self.directory.glob(".step_*") if p.is_dir()] if self.directory.exists() else []
+        for p in stale:
+            shutil.rmtree(p, ignore_errors=True)
+        return stale
+
     def latest(self) -> Path | None:
         """Path of the newest complete checkpoint, or None."""
         pointer = self.directory / "latest"

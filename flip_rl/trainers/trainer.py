@@ -152,6 +152,8 @@ class Trainer:
 
     def resume(self) -> bool:
         """Load the latest checkpoint in ``run_dir/ckpt`` if any; returns whether one was loaded."""
+        if self.rank == 0:
+            self.ckpt.clean_incomplete()
         if self.ckpt.latest() is None:
             return False
         meta = self.ckpt.load(self._objects(), {"optim": self.optimizer}, map_location=self.device)
