@@ -121,9 +121,15 @@ class PlannerConfig:
     beams: int = 2
     candidates: int = 2
     steps: int = 2
-    replace_every: int = 1
-    gamma: float = 0.98
-    use_value: bool = True  # False: FLIP-NV
+    replace_every: int = 1  # every this many steps the lowest-return beam is overwritten by the highest
+    gamma: float = 0.98  # plans are scored by their discounted return sum_t gamma^t V(clip_t)
+    use_value: bool = True  # False: FLIP-NV (candidates and the final beam picked at random)
+    num_inference_steps: int = 10  # DDIM steps of the dynamics module while planning
+    seed: int = 0  # base of the per-candidate seeds (batched and loop planners draw identical noise)
+    amp_dtype: str = "none"  # none | bf16 | fp16: autocast of the module calls (bf16 is for GPUs)
+    compile: bool = False  # torch.compile the modules' networks
+    max_plan_steps: int = 64  # long-horizon eval: cap on planning steps per demo
+    video_fps: int = 8  # long-horizon eval: mp4 frame rate
 
 
 @dataclass
@@ -171,7 +177,7 @@ PRESETS: dict[str, dict[str, Any]] = {
         "dynamics": {},
         "value": {},
         "policy": {},
-        "planner": {"beams": 4, "candidates": 4, "steps": 8},
+        "planner": {"beams": 4, "candidates": 4, "steps": 8, "num_inference_steps": 25, "amp_dtype": "bf16"},
         "eval": {"episodes_per_task": 50, "init_state_offset": 0},
     },
 }

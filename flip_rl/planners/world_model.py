@@ -1,0 +1,253 @@
+"""FLIP's world model for planning: the action, dynamics and value modules behind one small interface.
+
+This is the ONE place that knows the modules' call signatures; the env, the planners, the eval and the
+benchmark only use :class:`FlipWorldModel`:
+
+    propose(history, query, language, num_samples, generator) -> flows    R×N×V×L×K×2 float32 (pixels)
+    imagine(history, flows, language, generator, history_index) -> clip   R'×L×V×3×H×W uint8
+    score(clip, language) -> value                                       R'  float32
+
+``history`` is R×h×V×3×H×W uint8, ``query`` R×V×K×2 (the grid, pixel units), ``language`` R×E.
+``generator`` is ``None``, one ``torch.Generator``, or a list with one generator per *output row*
+(diffusers' ``randn_tensor`` convention): with per-row generators a row's randomness does not depend
+on which other rows share the call, so a batched planner and a per-candidate loop draw identical noise.
+
+Speed levers live here too: the history (and language) encodings are computed once per beam and reused
+by its A candidates when the dynamics module offers ``encode_history``; autocast (bf16/fp16) and
+``torch.compile`` of the modules' networks are options.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import inspect
+import time
+from collections import defaultdict
+from collections.abc import Iterator, Sequence
+
+import torch
+from tensordict import TensorDict
+from torch import nn
+
+from flip_rl.data.schema import FLOW_POINTS, FLOW_VISIBLE, HISTORY_PIXELS, LANGUAGE_EMBEDDING
+from flip_rl.errors import InputError
+
+PRED_FUTURE_PIXELS = ("pred_future", "pixels")
+
+GeneratorArg = torch.Generator | Sequence[torch.Generator] | None
+
+_AMP_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+
+
+def generators_from_seeds(seeds: torch.Tensor, device: torch.device | str = "cpu") -> list[torch.Generator]:
+    """One ``torch.Generator`` per integer seed (any shape, flattened row-major)."""
+    return [torch.Generator(device=device).manual_seed(int(s)) for s in seeds.reshape(-1).tolist()]
+
+
+def visible_from_flow(flows: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """Visibility of predicted tracks ``...×2`` (u, v pixels): inside the image → ``...`` bool."""
+    u, v = flows[..., 0], flows[..., 1]
+    return (u >= 0) & (u < width) & (v >= 0) & (v < height)
+
+
+class FlipWorldModel(nn.Module):
+    """The three FLIP modules bundled for planning (see the module docstring for the interface).
+
+    Args:
+        action: flow generator with ``generate(td, num_samples, generator=None) -> R×N×V×L×K×2``.
+        dynamics: video generator with ``generate(td, num_inference_steps, generator=None)`` returning
+            (or writing to ``("pred_future", "pixels")``) R×L×V×3×H×W uint8; optionally
+            ``encode_history(td)`` whose result ``generate`` accepts as ``history_encoding=``.
+        value: ``score(frames R×T×V×3×H×W uint8, language R×E) -> R``.
+        num_inference_steps: DDIM steps of the dynamics module.
+        amp_dtype: ``"none"``, ``"bf16"`` or ``"fp16"``: autocast around the module calls.
+        compile: ``torch.compile`` the modules' inner networks (their ``net``/``model``/``denoiser``
+            attributes where they exist, else the modules' ``forward``).
+    """
+
+    def __init__(
+        self,
+        action: nn.Module,
+        dynamics: nn.Module,
+        value: nn.Module,
+        *,
+        num_inference_steps: int = 10,
+        amp_dtype: str = "none",
+        compile: bool = False,
+    ) -> None:
+        super().__init__()
+        if amp_dtype not in _AMP_DTYPES:
+            raise InputError(f"amp_dtype={amp_dtype!r}; expected one of {sorted(_AMP_DTYPES)}")
+        if num_inference_steps < 1:
+            raise InputError(f"num_inference_steps={num_inference_steps}; expected >= 1")
+        for name, mod, method in (
+            ("action", action, "generate"),
+            ("dynamics", dynamics, "generate"),
+            ("value", value, "score"),
+        ):
+            if not callable(getattr(mod, method, None)):
+                raise InputError(f"the {name} module {type(mod).__name__} has no {method}() method")
+        self.action = action
+        self.dynamics = dynamics
+        self.value = value
+        self.num_inference_steps = num_inference_steps
+        self.amp_dtype = _AMP_DTYPES[amp_dtype]
+        self._encodes_history = callable(getattr(dynamics, "encode_history", None)) and (
+            "history_encoding" in inspect.signature(dynamics.generate).parameters
+        )
+        self.timings: dict[str, float] = defaultdict(float)  # seconds spent in each module
+        self.calls: dict[str, int] = defaultdict(int)
+        if compile:
+            for mod in (action, dynamics, value):
+                _compile_inner(mod)
+        for p in self.parameters():
+            p.requires_grad_(False)
+
+    @property
+    def device(self) -> torch.device:
+        for p in self.parameters():
+            return p.device
+        return torch.device("cpu")
+
+    # -- bookkeeping ------------------------------------------------------------------------------------
+    def reset_timings(self) -> None:
+        self.timings.clear()
+        self.calls.clear()
+
+    @contextlib.contextmanager
+    def _timed(self, name: str) -> Iterator[None]:
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+        start = time.perf_counter()
+        with torch.no_grad(), self._autocast():
+            yield
+        if self.device.type == "cuda":
+            torch.cuda.synchronize()
+        self.timings[name] += time.perf_counter() - start
+        self.calls[name] += 1
+
+    def _autocast(self):
+        if self.amp_dtype is None:
+            return contextlib.nullcontext()
+        return torch.autocast(device_type=self.device.type, dtype=self.amp_dtype)
+
+    # -- the interface ----------------------------------------------------------------------------------
+    def propose(
+        self,
+        history: torch.Tensor,
+        query: torch.Tensor,
+        language: torch.Tensor,
+        num_samples: int,
+        generator: GeneratorArg = None,
+    ) -> torch.Tensor:
+        """``num_samples`` flows per row from the action module: R×N×V×L×K×2 float32 (pixels).
+
+        With a generator list it must hold R·N generators, row-major (row r, sample n) → r·N + n.
+        """
+        rows = history.shape[0]
+        _check_generators(generator, rows * num_samples, "propose")
+        td = TensorDict(
+            {HISTORY_PIXELS: history, FLOW_POINTS: query[:, :, None], LANGUAGE_EMBEDDING: language},
+            batch_size=[rows],
+        )
+        with self._timed("action"):
+            flows = self.action.generate(td, num_samples, generator=generator)
+        return flows.float()
+
+    def imagine(
+        self,
+        history: torch.Tensor,
+        flows: torch.Tensor,
+        language: torch.Tensor,
+        generator: GeneratorArg = None,
+        history_index: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The next L frames for each flow: R'×L×V×3×H×W uint8.
+
+        ``history`` R×h×V×3×H×W and ``language`` R×E are per *history row*; ``flows`` R'×V×L×K×2 per
+        output row; ``history_index`` (R', int64, default ``arange(R)``) maps output rows to history rows,
+        so A candidates of one beam share one history encoding (computed once).
+        """
+        out_rows = flows.shape[0]
+        if history_index is None:
+            if history.shape[0] != out_rows:
+                raise InputError(
+                    f"imagine: history has {history.shape[0]} rows and flows {out_rows}; "
+                    "pass history_index to map flows to histories"
+                )
+            history_index = torch.arange(out_rows, device=flows.device)
+        _check_generators(generator, out_rows, "imagine")
+        height, width = history.shape[-2:]
+        visible = visible_from_flow(flows, height, width)
+        with self._timed("dynamics"):
+            if self._encodes_history:
+                base = TensorDict(
+                    {HISTORY_PIXELS: history, LANGUAGE_EMBEDDING: language}, batch_size=[history.shape[0]]
+                )
+                encoding = _index_rows(self.dynamics.encode_history(base), history_index)
+                td = TensorDict(
+                    {
+                        HISTORY_PIXELS: history[history_index],
+                        LANGUAGE_EMBEDDING: language[history_index],
+                        FLOW_POINTS: flows,
+                        FLOW_VISIBLE: visible,
+                    },
+                    batch_size=[out_rows],
+                )
+                out = self.dynamics.generate(
+                    td, self.num_inference_steps, generator=generator, history_encoding=encoding
+                )
+            else:
+                td = TensorDict(
+                    {
+                        HISTORY_PIXELS: history[history_index],
+                        LANGUAGE_EMBEDDING: language[history_index],
+                        FLOW_POINTS: flows,
+                        FLOW_VISIBLE: visible,
+                    },
+                    batch_size=[out_rows],
+                )
+                out = self.dynamics.generate(td, self.num_inference_steps, generator=generator)
+        if isinstance(out, TensorDict):
+            out = out.get(PRED_FUTURE_PIXELS)
+        elif out is None:
+            out = td.get(PRED_FUTURE_PIXELS)
+        return _to_uint8(out)
+
+    def score(self, clip: torch.Tensor, language: torch.Tensor) -> torch.Tensor:
+        """Value of each clip R×T×V×3×H×W uint8 under its language R×E → R float32."""
+        with self._timed("value"):
+            v = self.value.score(clip, language)
+        return v.float().reshape(clip.shape[0])
+
+
+def _to_uint8(frames: torch.Tensor) -> torch.Tensor:
+    if frames.dtype == torch.uint8:
+        return frames
+    return frames.float().round().clamp(0, 255).to(torch.uint8)
+
+
+def _index_rows(encoding, index: torch.Tensor):
+    """Select rows of a history encoding (a tensor, a TensorDict, or a tuple/dict of tensors)."""
+    if isinstance(encoding, torch.Tensor | TensorDict):
+        return encoding[index]
+    if isinstance(encoding, dict):
+        return {k: _index_rows(v, index) for k, v in encoding.items()}
+    if isinstance(encoding, tuple | list):
+        return type(encoding)(_index_rows(v, index) for v in encoding)
+    return encoding  # shared by all rows (e.g. None)
+
+
+def _check_generators(generator: GeneratorArg, rows: int, where: str) -> None:
+    if isinstance(generator, Sequence) and len(generator) != rows:
+        raise InputError(f"{where}: got {len(generator)} generators; expected one per output row ({rows})")
+
+
+def _compile_inner(module: nn.Module) -> None:
+    """``torch.compile`` the inner network of a module in place (the sampling loop stays eager)."""
+    for attr in ("denoiser", "net", "model", "dit", "transformer"):
+        inner = getattr(module, attr, None)
+        if isinstance(inner, nn.Module):
+            inner.compile()
+            return
+    module.compile()

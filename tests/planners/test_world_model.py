@@ -1,0 +1,82 @@
+import pytest
+import torch
+from conftest import SHAPES, StandInAction, StandInDynamics, StandInValue, make_start, make_world_model
+
+from flip_rl.data.schema import HISTORY_PIXELS, LANGUAGE_EMBEDDING
+from flip_rl.errors import InputError
+from flip_rl.planners.world_model import FlipWorldModel, generators_from_seeds, visible_from_flow
+from flip_rl.planners.world_model_env import QUERY_POINTS
+
+
+def _inputs(batch=3):
+    s = make_start(batch)
+    return s.get(HISTORY_PIXELS), s.get(QUERY_POINTS), s.get(LANGUAGE_EMBEDDING)
+
+
+def test_shapes_and_dtypes():
+    wm = make_world_model()
+    hist, query, lang = _inputs(3)
+    flows = wm.propose(hist, query, lang, 4)
+    v, length, k = SHAPES["views"], SHAPES["horizon"], SHAPES["num_points"]
+    assert flows.shape == (3, 4, v, length, k, 2) and flows.dtype == torch.float32
+    assert torch.allclose(flows[:, :, :, 0], query[:, None].expand(3, 4, v, k, 2))  # starts at the grid
+    clip = wm.imagine(hist, flows[:, 0], lang)
+    s = SHAPES["image_size"]
+    assert clip.shape == (3, length, v, 3, s, s) and clip.dtype == torch.uint8
+    assert wm.score(clip, lang).shape == (3,)
+    assert set(wm.timings) == {"action", "dynamics", "value"} and all(t > 0 for t in wm.timings.values())
+
+
+def test_per_row_generators_make_rows_independent_of_the_batch():
+    wm = make_world_model()
+    hist, query, lang = _inputs(3)
+    seeds = torch.arange(6).reshape(3, 2) + 100
+    batched = wm.propose(hist, query, lang, 2, generators_from_seeds(seeds))
+    alone = wm.propose(hist[1:2], query[1:2], lang[1:2], 2, generators_from_seeds(seeds[1]))
+    assert torch.equal(batched[1], alone[0])
+    clips = wm.imagine(hist, batched[:, 0], lang, generators_from_seeds(seeds[:, 0]))
+    clip1 = wm.imagine(hist[1:2], batched[1:2, 0], lang[1:2], generators_from_seeds(seeds[1:2, 0]))
+    assert torch.equal(clips[1], clip1[0])
+    other = wm.propose(hist, query, lang, 2, generators_from_seeds(seeds + 1))
+    assert not torch.equal(other, batched)
+
+
+def test_history_index_maps_candidates_to_histories_and_encodes_once():
+    class EncodingDynamics(StandInDynamics):
+        def __init__(self):
+            super().__init__()
+            self.encoded: list[int] = []
+
+        def encode_history(self, td):
+            self.encoded.append(td.batch_size[0])
+            return td.get(HISTORY_PIXELS).float()
+
+        def generate(self, td, num_inference_steps, generator=None, history_encoding=None):
+            assert torch.equal(history_encoding, td.get(HISTORY_PIXELS).float())
+            return super().generate(td, num_inference_steps, generator)
+
+    dyn = EncodingDynamics()
+    wm = FlipWorldModel(StandInAction(SHAPES["horizon"]), dyn, StandInValue(SHAPES["embedding_dim"]))
+    hist, query, lang = _inputs(2)
+    flows = wm.propose(hist, query, lang, 3).flatten(0, 1)
+    index = torch.tensor([0, 0, 0, 1, 1, 1])
+    clip = wm.imagine(hist, flows, lang, None, index)
+    assert clip.shape[0] == 6 and dyn.encoded == [2] and dyn.calls == [6]
+
+
+def test_visibility_is_inside_the_image():
+    pts = torch.tensor([[0.0, 0.0], [15.9, 3.0], [16.0, 3.0], [-0.1, 2.0]])
+    assert visible_from_flow(pts, 16, 16).tolist() == [True, True, False, False]
+
+
+def test_bad_inputs_raise_clear_errors():
+    with pytest.raises(InputError, match="amp_dtype"):
+        make_world_model(amp_dtype="fp8")
+    with pytest.raises(InputError, match="no score"):
+        FlipWorldModel(StandInAction(3), StandInDynamics(), torch.nn.Linear(2, 2))
+    wm = make_world_model()
+    hist, query, lang = _inputs(2)
+    with pytest.raises(InputError, match="one per output row"):
+        wm.propose(hist, query, lang, 2, generators_from_seeds(torch.arange(3)))
+    with pytest.raises(InputError, match="history_index"):
+        wm.imagine(hist, wm.propose(hist, query, lang, 2).flatten(0, 1), lang)
