@@ -1,1 +1,19 @@
-"""data."""
+"""data: the annotated-clip schema, the clip store / replay-buffer factory, HDF5 import/export, language encoders.
+
+``ClipStore``, ``make_clip_buffer`` and ``write_synthetic_store`` are re-exported lazily (importing the schema
+alone does not import TorchRL).
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+_LAZY = {"ClipStore", "make_clip_buffer", "write_synthetic_store"}
+
+
+def __getattr__(name: str) -> Any:
+    if name in _LAZY:
+        from flip_rl.data import store
+
+        return getattr(store, name)
+    raise AttributeError(f"module 'flip_rl.data' has no attribute {name!r}")
