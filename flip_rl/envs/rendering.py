@@ -1,0 +1,101 @@
+"""Offscreen MuJoCo rendering helpers: GL backend choice, anti-aliasing, image orientation, camera maths.
+
+Conventions (DESIGN.md, verified against MuJoCo ray casts):
+- MuJoCo's offscreen buffer (and robosuite's ``opengl`` image convention) has row 0 at the *bottom*:
+  an upright image is ``raw[::-1]`` (rows only, never columns).
+- On an upright image pixel centres are at ``u = column + 0.5``, ``v = row + 0.5``;
+  ``K = [[f, 0, W/2], [0, f, H/2], [0, 0, 1]]`` with ``f = 0.5·H / tan(fovy/2)``.
+- Metric depth from the depth buffer ``d``: ``z = near / (1 - d·(1 - near/far))``,
+  ``near/far = model.vis.map.znear/zfar × model.stat.extent``.
+- Extrinsics are camera-to-world, camera axes x right, y down, z forward.
+"""
+
+from __future__ import annotations
+
+import ctypes.util
+import os
+import sys
+from typing import Any
+
+import numpy as np
+
+ANTIALIAS_SAMPLES = 4  # MuJoCo's default offscreen multisampling
+
+
+def ensure_mujoco_gl() -> str:
+    """Choose the headless GL backend unless the user already did: ``egl``, else ``osmesa``.
+
+    Must run before ``mujoco``/``robosuite`` rendering modules are imported (robosuite binds its GL context
+    class at import time). Returns the backend in effect. Sets ``PYOPENGL_PLATFORM`` to match when unset.
+    """
+    backend = os.environ.get("MUJOCO_GL")
+    if backend is None:
+        if sys.platform == "darwin":
+            backend = "cgl"
+        elif ctypes.util.find_library("EGL") is not None:
+            backend = "egl"
+        elif ctypes.util.find_library("OSMesa") is not None:
+            backend = "osmesa"
+        else:
+            backend = "egl"  # let robosuite report the missing library
+        if "robosuite.utils.binding_utils" in sys.modules:
+            # too late to change what robosuite bound; keep the env var consistent with it
+            return os.environ.get("MUJOCO_GL", backend)
+        os.environ["MUJOCO_GL"] = backend
+    if backend in ("egl", "osmesa"):
+        os.environ.setdefault("PYOPENGL_PLATFORM", backend)
+    return backend
+
+
+def set_antialias(sim: Any, antialias: bool) -> bool:
+    """Set offscreen multisampling of a robosuite ``MjSim`` and rebuild its render context if it changed.
+
+    ``antialias=False`` sets ``model.vis.quality.offsamples = 0`` (~1.5× faster, exact depth). MuJoCo reads
+    it when the render context is created, so the context's buffers are rebuilt. Call it again whenever the
+    simulator is rebuilt (LIBERO's ``reset()`` rebuilds it). Returns True if anything changed.
+    """
+    want = ANTIALIAS_SAMPLES if antialias else 0
+    model = sim.model._model if hasattr(sim.model, "_model") else sim.model
+    ctx = getattr(sim, "_render_context_offscreen", None)
+    changed = int(model.vis.quality.offsamples) != want
+    model.vis.quality.offsamples = want
+    if ctx is not None and (changed or int(ctx.con.offSamples) != want):
+        ctx.gl_ctx.make_current()
+        ctx.con.free()
+        ctx._set_mujoco_context_and_buffers()
+        return True
+    return changed
+
+
+def upright(raw: np.ndarray) -> np.ndarray:
+    """A MuJoCo/OpenGL-oriented image (row 0 at the bottom) → upright (row 0 at the top). Rows only."""
+    return raw[::-1]
+
+
+def depth_to_metric(depth_buffer: np.ndarray, model: Any) -> np.ndarray:
+    """Depth-buffer values in [0, 1] → metric z-depth (metres, along the optical axis), float32."""
+    extent = float(model.stat.extent)
+    near = float(model.vis.map.znear) * extent
+    far = float(model.vis.map.zfar) * extent
+    d = depth_buffer.astype(np.float64)
+    return (near / (1.0 - d * (1.0 - near / far))).astype(np.float32)
+
+
+def intrinsics(fovy_deg: float, height: int, width: int) -> np.ndarray:
+    """3×3 pinhole intrinsics for an upright image (pixel centres at +0.5)."""
+    f = 0.5 * height / np.tan(np.deg2rad(fovy_deg) / 2.0)
+    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+
+
+def camera_to_world(sim: Any, camera_name: str) -> np.ndarray:
+    """4×4 camera-to-world transform of a named camera at the sim's current state (x right, y down, z fwd).
+
+    MuJoCo cameras look along their −z with y up; the OpenCV-style frame is ``R · diag(1, −1, −1)``.
+    """
+    cam_id = sim.model.camera_name2id(camera_name)
+    rot = np.asarray(sim.data.cam_xmat[cam_id], dtype=np.float64).reshape(3, 3)
+    pos = np.asarray(sim.data.cam_xpos[cam_id], dtype=np.float64)
+    out = np.eye(4)
+    out[:3, :3] = rot @ np.diag([1.0, -1.0, -1.0])
+    out[:3, 3] = pos
+    return out
