@@ -71,11 +71,17 @@ class DataConfig:
 class AutoencoderConfig:
     """Latent autoencoder for the dynamics module (diffusers AutoencoderKL) or raw pixels."""
 
-    kind: str = "kl"  # kl | pixel | pretrained
-    pretrained_path: str | None = None
+    kind: str = "kl"  # kl (small AutoencoderKL trained here) | pretrained (local SD/SDXL VAE dir) | pixel
+    pretrained_path: str | None = None  # a diffusers AutoencoderKL folder (kind=pretrained)
     latent_channels: int = 4
-    block_out_channels: list[int] = field(default_factory=lambda: [32, 64])
+    # one entry per resolution level; len - 1 downsamplings (3 levels: 64 px → 16×16 latents)
+    block_out_channels: list[int] = field(default_factory=lambda: [32, 64, 64])
     layers_per_block: int = 1
+    norm_num_groups: int = 16
+    mid_attention: bool = False  # the mid-block self-attention of AutoencoderKL
+    kl_weight: float = 1e-6  # β of the KL term (recon is MSE on [-1, 1] pixels)
+    scale_batches: int = 8  # batches of frames used to estimate the latent shift/scale (unit variance)
+    val_batches: int = 2
     train: TrainConfig = _train(steps=300, batch_size=32, lr=3e-4)
 
 
@@ -84,33 +90,156 @@ class ActionConfig:
     """The flow-generating action module (FlowCVAE and its ablations)."""
 
     variant: str = "cvae"  # cvae | abs | noaux | diffusion
+    hidden: int = 64  # transformer width D
+    enc_layers: int = 2  # CVAE posterior encoder depth
+    dec_layers: int = 2  # decoder (and diffusion denoiser) depth
+    heads: int = 4
+    mlp_ratio: float = 4.0
+    patch_size: int = 8  # image patches (the h history frames of a view are stacked as channels)
+    latent_dim: int = 16  # z
+    point_freqs: int = 4  # Fourier frequencies of the query-point coordinates
+    max_views: int = 4  # size of the learned view-embedding table
+    # flow units: 1 unit = min(H, W) / (2 · flow_gain) pixels (heads, losses and the diffusion sample use it)
+    flow_gain: float = 10.0
+    # loss weights
+    direction_weight: float = 1.0  # 1 - cos(d_pred, d_gt) over steps that move more than direction_min_px
+    scale_weight: float = 1.0  # L1 on per-step scales
+    ade_weight: float = 1.0  # mean L2 error of the cumulatively rebuilt flow
+    coord_weight: float = 1.0  # abs variant: L1 on the absolute coordinates
+    kl_weight: float = 1e-3
+    free_bits: float = 0.0  # nats per latent dimension below which KL is not penalised (0 = off)
+    aux_image_weight: float = 1.0  # reconstruct history patches from the decoder's image tokens
+    aux_flow_weight: float = 1.0  # reconstruct absolute flow coordinates from the decoder's query tokens
+    direction_min_px: float = 0.1  # steps shorter than this have no direction target
+    # diffusion variant
+    diffusion_train_steps: int = 100
+    diffusion_inference_steps: int = 10
+    diffusion_scheduler: str = "ddim"  # ddim | ddpm (inference)
+    diffusion_beta_schedule: str = "squaredcos_cap_v2"
+    # evaluation
+    moving_threshold_px: float = 1.0  # a (point, step) is "moving" when its true step length is >= this
+    val_batches: int = 4  # held-out batches per validation
+    eval_samples: int = 4  # N of the best-of-N metrics
     train: TrainConfig = _train(steps=400, batch_size=16, lr=3e-4)
+
+
+# The paper's action-module sizes (DESIGN.md), as ActionConfig overrides: load_config("paper",
+# [f"action.{k}={v}" for k, v in ACTION_SIZES["S"].items()]) picks CVAE-S.
+ACTION_SIZES: dict[str, dict[str, Any]] = {
+    "S": {"enc_layers": 4, "dec_layers": 6, "hidden": 384, "heads": 4, "patch_size": 8, "train.lr": 1e-4},
+    "B": {"enc_layers": 6, "dec_layers": 8, "hidden": 768, "heads": 8, "patch_size": 8, "train.lr": 5e-5},
+    "L": {"enc_layers": 8, "dec_layers": 12, "hidden": 1024, "heads": 12, "patch_size": 8, "train.lr": 1e-5},
+}
 
 
 @dataclass
 class DynamicsConfig:
-    """The flow-conditioned latent video DiT."""
+    """The flow-conditioned latent video DiT (and its ``sc`` / ``noflow`` baselines)."""
 
-    variant: str = "flip"  # flip | sc | noflow
+    variant: str = "flip"  # flip (flow tokens by cross-attention) | sc (pooled flow in AdaLN) | noflow
+    hidden: int = 128  # transformer width D
+    depth: int = 4  # blocks, alternating spatial / temporal attention (even: depth/2 of each)
+    heads: int = 4
+    mlp_ratio: float = 4.0
+    patch_size: int = 4  # latent patch (16×16 latents → 4×4 tokens per frame)
+    point_freqs: int = 4  # Fourier frequencies of each flow point's coordinates
+    max_views: int = 4  # size of the learned view-embedding table
+    learn_sigma: bool = False  # DiT's learned (interpolated) variance, trained with the VLB term
+    # diffusion
+    num_train_timesteps: int = 1000
+    beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: str = "v_prediction"  # epsilon | v_prediction | sample
+    sampler: str = "ddim"  # ddim | dpmsolver
+    num_inference_steps: int = 10
+    timestep_spacing: str = "trailing"
+    cond_drop_prob: float = 0.1  # drop flow + language together (classifier-free guidance); 0 = off
+    guidance_scale: float = 1.0  # 1 = no guidance
+    # data / evaluation
+    autoencoder_ckpt: str | None = None  # default: <run_dir>/../autoencoder/ckpt (trained if missing)
+    cache_latents: bool = True  # encode every store frame once (CPU); False: encode each batch
+    eval_clips: int = 16  # held-out clips of the eval
+    eval_batch: int = 8
     train: TrainConfig = _train(steps=400, batch_size=8, lr=3e-4)
+
+
+# The paper's DiT sizes (DESIGN.md), as DynamicsConfig overrides (PRESETS["paper"] uses DiT-S).
+DYNAMICS_SIZES: dict[str, dict[str, Any]] = {
+    "S": {"depth": 8, "hidden": 384, "heads": 6, "train.lr": 1e-4},
+    "B": {"depth": 12, "hidden": 768, "heads": 12, "train.lr": 1e-4},
+    "L": {"depth": 16, "hidden": 1024, "heads": 16, "train.lr": 1e-4},
+}
 
 
 @dataclass
 class ValueConfig:
-    """The LIV value module."""
+    """The LIV value module: V = cos(psi_I(state), psi_L(language)) / (1 - gamma); a state is a clip."""
 
-    clip_length: int = 4  # frames per LIV state; 1 = original frame-level LIV
+    clip_length: int = 4  # frames per LIV state (the clip ending at step t); 1 = original frame-level LIV
     gamma: float = 0.98
-    train: TrainConfig = _train(steps=300, batch_size=16, lr=3e-4)
+    view: int = 0  # camera view the value looks at (0 = agentview)
+    in_key: list[str] = field(default_factory=lambda: ["pred_future", "pixels"])  # frames B×T×V×3×H×W
+    # image encoder psi_I: conv | vit | a name registered with flip_rl.modules.value.register_image_encoder
+    encoder: str = "conv"
+    conv_channels: list[int] = field(default_factory=lambda: [32, 64, 64, 128])  # one stride-2 stage each
+    vit_dim: int = 128
+    vit_depth: int = 4
+    vit_heads: int = 4
+    patch_size: int = 8
+    frame_dim: int = 128  # per-frame feature width before clip pooling
+    clip_pool: str = "mean"  # last (last frame only) | mean | transformer (over the clip's frames)
+    pool_depth: int = 1  # transformer pooling layers
+    pool_heads: int = 4
+    embed_dim: int = 64  # width of the shared LIV latent (image and language)
+    language_hidden: int = 256  # psi_L MLP hidden width
+    pretrained_path: str | None = None  # local .safetensors / .pt state dict for the image encoder
+    pretrained_prefix: str = ""  # keep only keys with this prefix (stripped) from the pretrained file
+    freeze_encoder: bool = False  # train only pooling, projections and psi_L
+    # LIV loss
+    image_weight: float = 1.0  # VIP term with the goal *image* state as goal
+    language_weight: float = 1.0  # VIP term with the language embedding as goal (LIV's "langweight")
+    nce_weight: float = 1.0  # InfoNCE goal image <-> its language, other tasks' languages as negatives
+    nce_temperature: float = 0.1  # softmax temperature of the InfoNCE logits (cosines)
+    # sub-trajectory sampling
+    random_start: bool = False  # False: start = first frame (LIV on robot demos); True: uniform start (VIP)
+    aug_shift: int = 4  # random shift augmentation in pixels, the same for a whole sub-trajectory (0 = off)
+    cache_episodes: int = 256  # episodes whose pixels the sampler keeps in memory
+    # evaluation
+    eval_batch: int = 64  # states scored per forward pass when drawing value curves
+    val_batches: int = 4  # held-out loss batches per validation
+    max_plot_episodes: int = 6
+    # EMA 0.99: with a few hundred steps, 0.999 would leave the averaged weights close to initialisation
+    train: TrainConfig = _train(steps=300, batch_size=16, lr=3e-4, ema_decay=0.99)
 
 
 @dataclass
 class PolicyConfig:
     """The plan-conditioned diffusion policy."""
 
-    variant: str = "fv"  # dp | f | v | fv
-    action_horizon: int = 16
-    n_action_steps: int = 8
+    variant: str = "fv"  # dp (no plan) | f (flow plan) | v (video plan) | fv (both)
+    action_horizon: int = 16  # Ta, actions per predicted chunk
+    n_action_steps: int = 8  # actions executed before replanning
+    hidden: int = 96  # width of every token
+    heads: int = 4
+    depth: int = 3  # AdaLN-Zero denoiser blocks over the action chunk (cross-attend to the context)
+    context_depth: int = 1  # transformer layers over the observation + plan tokens
+    mlp_ratio: float = 2.0
+    image_patch: int = 8  # patch size of the image encoder's stem
+    image_tokens: int = 2  # each image pooled to image_tokens × image_tokens tokens
+    point_freqs: int = 4  # Fourier frequencies of a flow track's start point
+    video_stride: int = 2  # use every n-th frame of the video plan (its last frame always kept)
+    use_flow_visibility: bool = False  # planner flows carry no visibility: off keeps train = act inputs
+    use_proprio: bool = True
+    random_shift: int = 4  # training augmentation: shift history images by up to this many pixels
+    train_timesteps: int = 100  # DDPM steps of the training noise schedule
+    beta_schedule: str = "squaredcos_cap_v2"
+    prediction_type: str = "sample"  # sample | epsilon | v_prediction (sample learns far faster when tiny)
+    inference_steps: int = 8  # DDIM steps at acting time
+    timestep_spacing: str = "trailing"  # DDIM spacing; trailing starts from pure noise even with 1 step
+    flow_key: list[str] = field(default_factory=lambda: ["flow", "points"])  # ("plan","flow") when acting
+    flow_visible_key: list[str] = field(default_factory=lambda: ["flow", "visible"])
+    video_key: list[str] = field(default_factory=lambda: ["future", "pixels"])  # ("plan","video") when acting
+    eval_batches: int = 4  # held-out batches of the offline action-MSE evaluation
+    eval_steps_sweep: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16])  # DDIM steps compared
     train: TrainConfig = _train(steps=400, batch_size=16, lr=3e-4)
 
 
@@ -172,11 +301,55 @@ PRESETS: dict[str, dict[str, Any]] = {
         "collect": {"episodes_per_task": 50},
         "annotate": {"grid": 23, "horizon": 16},
         "data": {"history": 16},
-        "autoencoder": {"block_out_channels": [128, 256, 512, 512], "layers_per_block": 2},
-        "action": {},
-        "dynamics": {},
-        "value": {},
-        "policy": {},
+        "autoencoder": {
+            "block_out_channels": [128, 256, 512, 512],
+            "layers_per_block": 2,
+            "norm_num_groups": 32,
+            "mid_attention": True,
+        },
+        # CVAE-B (DESIGN.md): enc 6 / dec 8 layers, hidden 768, 8 heads, patch 8, lr 5e-5.
+        # CVAE-S / CVAE-L are in ACTION_SIZES; select one with e.g. action.hidden=384 ... overrides.
+        "action": {
+            "hidden": 768,
+            "enc_layers": 6,
+            "dec_layers": 8,
+            "heads": 8,
+            "patch_size": 8,
+            "latent_dim": 64,
+            "point_freqs": 8,
+            "train": {"lr": 5e-5, "device": "cuda"},
+        },
+        "dynamics": {
+            "depth": 8,
+            "hidden": 384,
+            "heads": 6,
+            "patch_size": 2,
+            "learn_sigma": True,
+            "num_inference_steps": 25,
+            "cache_latents": False,
+            "train": {"steps": 200000, "batch_size": 32, "lr": 1e-4, "ema_decay": 0.9999},
+        },
+        "value": {
+            "conv_channels": [64, 128, 256, 256],
+            "frame_dim": 512,
+            "embed_dim": 256,
+            "language_hidden": 512,
+            "train": {"steps": 20000, "batch_size": 64, "lr": 1e-4, "ema_decay": 0.999, "device": "cuda"},
+        },
+        "policy": {
+            "hidden": 256,
+            "heads": 4,
+            "depth": 8,
+            "context_depth": 2,
+            "mlp_ratio": 4.0,
+            "image_patch": 8,
+            "image_tokens": 4,
+            "video_stride": 1,
+            "random_shift": 8,
+            "train_timesteps": 100,
+            "inference_steps": 16,  # the paper sampled with 500 steps; see README for steps vs quality
+            "train": {"steps": 100000, "batch_size": 64, "lr": 1e-4, "warmup_steps": 500, "ema_decay": 0.9999},
+        },
         "planner": {"beams": 4, "candidates": 4, "steps": 8, "num_inference_steps": 25, "amp_dtype": "bf16"},
         "eval": {"episodes_per_task": 50, "init_state_offset": 0},
     },

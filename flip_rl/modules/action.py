@@ -1,0 +1,354 @@
+"""The action module of FLIP: a transformer CVAE that proposes flows (``FlowCVAE``), and its ablations.
+
+Inputs (model-sample layout, :mod:`flip_rl.data.schema`):
+    ("history", "pixels")  B×h×V×3×H×W uint8    image history; a view's h frames are stacked as 3h channels
+    ("flow", "points")     B×V×L'×K×2 float32   only ``[:, :, 0]`` (the V×K query points, pixels) is read at
+                                                 inference, so L' may be 1; at training time L' = L, the target
+    "language_embedding"   B×E float32 (or B×T×E tokens)
+
+Outputs of ``forward`` (inference, z ~ N(0, I)):
+    ("pred_flow", "points")     B×V×L×K×2   pixels; ``points[:, :, 0]`` = the query points
+    ("pred_flow", "scale")      B×V×(L-1)×K pixels per step, >= 0
+    ("pred_flow", "direction")  B×V×(L-1)×K×2 unit vectors (pixel space)
+with ``points[:, :, i+1] = points[:, :, i] + scale[:, :, i, :, None] · direction[:, :, i]`` (one delta per
+future step; step 0 is the query grid itself).
+
+Token layout (one model over all V views): V·K query tokens (Fourier features of the point, the history's
+pixel colours at the point and the patch feature under it, bilinearly sampled, + a view code),
+V·N image tokens (patches of the stacked history + 2-D sin-cos position + a view code), language token(s).
+Encoder (training only): [CLS, flow tokens, image, language] → CLS → (mu, logvar) → z = mu + exp(logvar/2)·eps.
+Decoder: [query, image, language, z] → per query point, per future step, a scale (softplus) and a direction
+(normalised 2-vector). Auxiliary heads reconstruct the history patches from the decoder's image tokens and
+the absolute flow coordinates from its query tokens.
+
+Variants (``ActionConfig.variant``): ``cvae``; ``noaux`` (no auxiliary heads); ``abs`` (the decoder regresses
+absolute normalised coordinates per step, the paper's Ours-ABS; scale/direction are derived from them);
+``diffusion`` lives in :mod:`flip_rl.modules.action_diffusion`. Flow quantities inside the network are in
+*flow units*: 1 unit = ``min(H, W) / (2 · flow_gain)`` pixels.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from flip_rl.config import ActionConfig
+from flip_rl.data.schema import FLOW_POINTS, HISTORY_PIXELS, LANGUAGE_EMBEDDING
+from flip_rl.errors import InputError
+from flip_rl.modules.blocks import PatchEmbed, Transformer, fourier_point_features, patchify, sincos_embed_2d
+
+PRED_POINTS = ("pred_flow", "points")
+PRED_SCALE = ("pred_flow", "scale")
+PRED_DIRECTION = ("pred_flow", "direction")
+
+VARIANTS = ("cvae", "abs", "noaux", "diffusion")
+
+
+@dataclass(frozen=True)
+class ActionShapes:
+    """The data shapes an action module is built for (from the store's meta and the config)."""
+
+    history: int  # h, frames of image history
+    horizon: int  # L, points per track (step 0 = the query point)
+    views: int  # V
+    embedding_dim: int  # E, language embedding width
+
+
+@dataclass
+class ActionContext:
+    """Everything the decoder needs that does not depend on z: embedded once, decoded for many z.
+
+    image: B×(V·N)×D, query: B×(V·K)×D, language: B×T×D tokens; grid: B×V×K×2 query points (pixels);
+    patches: B×(V·N)×(p·p·3h) reconstruction targets in [-1, 1]; image_hw: (H, W).
+    """
+
+    image: torch.Tensor
+    query: torch.Tensor
+    language: torch.Tensor
+    grid: torch.Tensor
+    patches: torch.Tensor
+    image_hw: tuple[int, int]
+
+    @property
+    def batch_size(self) -> int:
+        return self.image.shape[0]
+
+    def repeat(self, n: int) -> ActionContext:
+        """Each element repeated n times in a row (B → B·n, element b at rows b·n .. b·n+n-1)."""
+        r = lambda x: x.repeat_interleave(n, dim=0)  # noqa: E731
+        return ActionContext(
+            r(self.image), r(self.query), r(self.language), r(self.grid), r(self.patches), self.image_hw
+        )
+
+
+@dataclass
+class FlowPrediction:
+    """A decoded flow: points B×V×L×K×2 px, scale B×V×(L-1)×K px, direction B×V×(L-1)×K×2 unit."""
+
+    points: torch.Tensor
+    scale: torch.Tensor
+    direction: torch.Tensor
+
+
+def flow_unit_px(image_hw: tuple[int, int], flow_gain: float) -> float:
+    """Pixels per flow unit."""
+    return min(image_hw) / (2.0 * flow_gain)
+
+
+def rebuild_flow(grid: torch.Tensor, scale: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
+    """Cumulative flow from the query points: grid B×V×K×2, scale B×V×S×K, direction B×V×S×K×2 → B×V×(S+1)×K×2."""
+    deltas = scale.unsqueeze(-1) * direction
+    return torch.cat([grid.unsqueeze(2), grid.unsqueeze(2) + deltas.cumsum(dim=2)], dim=2)
+
+
+def scale_direction_from_points(points: torch.Tensor, eps: float = 1e-6) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-step scale (>= 0) and unit direction of a flow B×V×L×K×2 (zero steps get direction (1, 0))."""
+    delta = points[:, :, 1:] - points[:, :, :-1]
+    scale = delta.norm(dim=-1)
+    fallback = torch.zeros_like(delta)
+    fallback[..., 0] = 1.0
+    direction = torch.where((scale > eps).unsqueeze(-1), delta / scale.clamp_min(eps).unsqueeze(-1), fallback)
+    return scale, direction
+
+
+def check_action_inputs(td: TensorDictBase, shapes: ActionShapes, need_target: bool = False) -> None:
+    """Raise :class:`InputError` naming the first input of the wrong shape or dtype."""
+    pixels = td.get(HISTORY_PIXELS, None)
+    if pixels is None or pixels.dim() != 6 or pixels.dtype != torch.uint8:
+        got = None if pixels is None else f"{tuple(pixels.shape)} {pixels.dtype}"
+        raise InputError(f"action module: {HISTORY_PIXELS} must be B×h×V×3×H×W uint8, got {got}")
+    b, h, v = pixels.shape[:3]
+    if h != shapes.history or v != shapes.views or pixels.shape[3] != 3:
+        raise InputError(
+            f"action module: {HISTORY_PIXELS} is {tuple(pixels.shape)}; the model expects "
+            f"h={shapes.history}, V={shapes.views}, 3 channels"
+        )
+    points = td.get(FLOW_POINTS, None)
+    if points is None or points.dim() != 5 or points.shape[0] != b or points.shape[1] != v:
+        got = None if points is None else tuple(points.shape)
+        raise InputError(f"action module: {FLOW_POINTS} must be B×V×L×K×2 with B={b}, V={v}, got {got}")
+    if need_target and points.shape[2] != shapes.horizon:
+        raise InputError(
+            f"action module: training needs {FLOW_POINTS} with L={shapes.horizon} steps, got {points.shape[2]}"
+        )
+    lang = td.get(LANGUAGE_EMBEDDING, None)
+    if lang is None or lang.shape[-1] != shapes.embedding_dim or lang.dim() not in (2, 3):
+        got = None if lang is None else tuple(lang.shape)
+        raise InputError(
+            f"action module: {LANGUAGE_EMBEDDING!r} must be B×E or B×T×E with E={shapes.embedding_dim}, got {got}"
+        )
+
+
+class FlowTokenizer(nn.Module):
+    """Embeds image history, query points, language (and, for the posterior, true flows) as D-wide tokens."""
+
+    def __init__(self, cfg: ActionConfig, shapes: ActionShapes):
+        super().__init__()
+        if shapes.views > cfg.max_views:
+            raise InputError(f"action module: {shapes.views} views > action.max_views={cfg.max_views}")
+        d = cfg.hidden
+        self.cfg, self.shapes = cfg, shapes
+        self.patch = PatchEmbed(3 * shapes.history, d, cfg.patch_size)
+        self.view_embed = nn.Embedding(cfg.max_views, d)
+        point_dim = 2 + 4 * cfg.point_freqs + 3 * shapes.history  # Fourier code + the point's pixel colours
+        self.local_proj = nn.Linear(d, d)  # the patch feature under each query point
+        self.query_proj = nn.Sequential(nn.Linear(point_dim, d), nn.GELU(approximate="tanh"), nn.Linear(d, d))
+        self.flow_proj = nn.Sequential(
+            nn.Linear(2 * (shapes.horizon - 1), d), nn.GELU(approximate="tanh"), nn.Linear(d, d)
+        )
+        self.lang_proj = nn.Linear(shapes.embedding_dim, d)
+        nn.init.normal_(self.view_embed.weight, std=0.02)
+
+    def context(self, td: TensorDictBase) -> ActionContext:
+        pixels = td.get(HISTORY_PIXELS)
+        b, h, v, c, hh, ww = pixels.shape
+        x = pixels.float().div(127.5).sub(1.0).permute(0, 2, 1, 3, 4, 5).reshape(b * v, h * c, hh, ww)
+        tokens = self.patch(x)  # (B·V)×N×D
+        p, d = self.cfg.patch_size, self.cfg.hidden
+        gh, gw = hh // p, ww // p
+        pos = sincos_embed_2d(gh, gw, d).to(tokens)
+        views = self.view_embed.weight[:v]  # V×D
+        patches = patchify(x, p).view(b, v * gh * gw, -1)
+
+        grid = td.get(FLOW_POINTS)[:, :, 0].float()  # B×V×K×2
+        k = grid.shape[2]
+        # where each query point lies, in grid_sample's [-1, 1] coordinates (u = column + 0.5 convention)
+        where = (grid / torch.tensor([ww, hh], dtype=grid.dtype, device=grid.device) * 2 - 1).view(
+            b * v, k, 1, 2
+        )
+        colours = F.grid_sample(x, where, align_corners=False).view(b, v, -1, k).transpose(-1, -2)
+        fmap = tokens.transpose(1, 2).reshape(b * v, d, gh, gw)
+        local = F.grid_sample(fmap, where, align_corners=False).view(b, v, d, k).transpose(-1, -2)
+        feats = torch.cat([fourier_point_features(grid, (hh, ww), self.cfg.point_freqs), colours], dim=-1)
+        query = self.query_proj(feats) + self.local_proj(local) + views[None, :, None]  # B×V×K×D
+        tokens = tokens.view(b, v, gh * gw, d) + pos + views[None, :, None]
+
+        lang = td.get(LANGUAGE_EMBEDDING).float()
+        lang = self.lang_proj(lang if lang.dim() == 3 else lang.unsqueeze(1))
+        return ActionContext(
+            image=tokens.flatten(1, 2),
+            query=query.flatten(1, 2),
+            language=lang,
+            grid=grid,
+            patches=patches,
+            image_hw=(hh, ww),
+        )
+
+    def flow_tokens(self, ctx: ActionContext, points: torch.Tensor) -> torch.Tensor:
+        """True flow B×V×L×K×2 px → one token per track, B×(V·K)×D (the query token + its motion code)."""
+        unit = flow_unit_px(ctx.image_hw, self.cfg.flow_gain)
+        rel = (points[:, :, 1:] - points[:, :, :1]) / unit  # B×V×(L-1)×K×2
+        rel = rel.permute(0, 1, 3, 2, 4).flatten(3)  # B×V×K×(2(L-1))
+        return ctx.query + self.flow_proj(rel).flatten(1, 2)
+
+
+class FlowCVAE(TensorDictModuleBase):
+    """Transformer CVAE over flows (variants ``cvae``, ``noaux``, ``abs``); see the module docstring."""
+
+    def __init__(self, cfg: ActionConfig, shapes: ActionShapes):
+        super().__init__()
+        if cfg.variant not in ("cvae", "abs", "noaux"):
+            raise InputError(f"FlowCVAE: action.variant={cfg.variant!r}; expected cvae, abs or noaux")
+        if shapes.horizon < 2:
+            raise InputError(f"FlowCVAE: horizon L={shapes.horizon} must be >= 2")
+        self.cfg, self.shapes = cfg, shapes
+        self.in_keys = [HISTORY_PIXELS, FLOW_POINTS, LANGUAGE_EMBEDDING]
+        self.out_keys = [PRED_POINTS, PRED_SCALE, PRED_DIRECTION]
+        d, steps = cfg.hidden, shapes.horizon - 1
+        self.tokenizer = FlowTokenizer(cfg, shapes)
+        self.segment = nn.Parameter(torch.randn(5, d) * 0.02)  # query/flow, image, language, z, cls
+        self.cls = nn.Parameter(torch.randn(1, 1, d) * 0.02)
+        self.encoder = Transformer(d, cfg.enc_layers, cfg.heads, cfg.mlp_ratio)
+        self.to_posterior = nn.Linear(d, 2 * cfg.latent_dim)
+        self.z_proj = nn.Linear(cfg.latent_dim, d)
+        self.decoder = Transformer(d, cfg.dec_layers, cfg.heads, cfg.mlp_ratio)
+        self.is_abs = cfg.variant == "abs"
+        self.flow_head = nn.Linear(d, steps * (2 if self.is_abs else 3))
+        self.has_aux = cfg.variant != "noaux"
+        if self.has_aux:
+            patch_dim = cfg.patch_size**2 * 3 * shapes.history
+            self.aux_image_head = nn.Linear(d, patch_dim)
+            self.aux_flow_head = None if self.is_abs else nn.Linear(d, steps * 2)
+        nn.init.normal_(self.to_posterior.weight, std=0.02)  # posterior starts near the prior
+        nn.init.zeros_(self.to_posterior.bias)
+
+    # -- pieces --------------------------------------------------------------------------------------
+    def encode_context(self, td: TensorDictBase) -> ActionContext:
+        """Embed history, query points and language once (decode many z with :meth:`decode`)."""
+        check_action_inputs(td, self.shapes)
+        return self.tokenizer.context(td)
+
+    def posterior(self, ctx: ActionContext, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """q(z | flow, history, language): true flow B×V×L×K×2 px → (mu, logvar), each B×Z."""
+        s = self.segment
+        tokens = torch.cat(
+            [
+                self.cls.expand(ctx.batch_size, -1, -1) + s[4],
+                self.tokenizer.flow_tokens(ctx, points) + s[0],
+                ctx.image + s[1],
+                ctx.language + s[2],
+            ],
+            dim=1,
+        )
+        mu, logvar = self.to_posterior(self.encoder(tokens)[:, 0]).chunk(2, dim=-1)
+        return mu, logvar
+
+    def decode_tokens(self, ctx: ActionContext, z: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Decoder outputs: query tokens B×(V·K)×D and image tokens B×(V·N)×D, for latents z B×Z."""
+        if z.shape != (ctx.batch_size, self.cfg.latent_dim):
+            raise InputError(
+                f"FlowCVAE.decode: z must be {ctx.batch_size}×{self.cfg.latent_dim}, got {tuple(z.shape)}"
+            )
+        s = self.segment
+        nq, ni = ctx.query.shape[1], ctx.image.shape[1]
+        tokens = torch.cat(
+            [ctx.query + s[0], ctx.image + s[1], ctx.language + s[2], self.z_proj(z).unsqueeze(1) + s[3]],
+            dim=1,
+        )
+        out = self.decoder(tokens)
+        return out[:, :nq], out[:, nq : nq + ni]
+
+    def _per_point(self, x: torch.Tensor, ctx: ActionContext, channels: int) -> torch.Tensor:
+        """B×(V·K)×(S·c) head output → B×V×S×K×c."""
+        b, v, k = ctx.grid.shape[:3]
+        return x.view(b, v, k, self.shapes.horizon - 1, channels).permute(0, 1, 3, 2, 4)
+
+    def flow_from_tokens(self, ctx: ActionContext, query_out: torch.Tensor) -> FlowPrediction:
+        """Decoder query tokens → the flow (points, scale, direction)."""
+        unit = flow_unit_px(ctx.image_hw, self.cfg.flow_gain)
+        if self.is_abs:
+            hw = torch.tensor(
+                [ctx.image_hw[1], ctx.image_hw[0]], dtype=query_out.dtype, device=query_out.device
+            )
+            coords = self._per_point(self.flow_head(query_out), ctx, 2)  # normalised [-1, 1] coordinates
+            future = (coords + 1) * 0.5 * hw
+            points = torch.cat([ctx.grid.unsqueeze(2), future], dim=2)
+            scale, direction = scale_direction_from_points(points)
+            return FlowPrediction(points, scale, direction)
+        raw = self._per_point(self.flow_head(query_out), ctx, 3)
+        scale = F.softplus(raw[..., 0]) * unit  # pixels, >= 0
+        direction = F.normalize(raw[..., 1:], dim=-1, eps=1e-8)
+        return FlowPrediction(rebuild_flow(ctx.grid, scale, direction), scale, direction)
+
+    def aux_outputs(
+        self, ctx: ActionContext, query_out: torch.Tensor, image_out: torch.Tensor
+    ) -> dict[str, torch.Tensor]:
+        """Auxiliary reconstructions: ``patches`` B×(V·N)×P ([-1, 1]); ``points`` B×V×L×K×2 px (not abs)."""
+        if not self.has_aux:
+            return {}
+        out = {"patches": self.aux_image_head(image_out)}
+        if self.aux_flow_head is not None:
+            unit = flow_unit_px(ctx.image_hw, self.cfg.flow_gain)
+            rel = self._per_point(self.aux_flow_head(query_out), ctx, 2) * unit
+            out["points"] = torch.cat([ctx.grid.unsqueeze(2), ctx.grid.unsqueeze(2) + rel], dim=2)
+        return out
+
+    def decode(self, ctx: ActionContext, z: torch.Tensor) -> FlowPrediction:
+        """Flows for latents z (B×Z), one per context element."""
+        query_out, _ = self.decode_tokens(ctx, z)
+        return self.flow_from_tokens(ctx, query_out)
+
+    def sample_prior(
+        self, n: int, device: torch.device | str = "cpu", generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """n latents from N(0, I), n×Z."""
+        return torch.randn(n, self.cfg.latent_dim, generator=generator, device=device)
+
+    # -- TensorDict interface ------------------------------------------------------------------------
+    def forward(self, tensordict: TensorDictBase, generator: torch.Generator | None = None) -> TensorDictBase:
+        """Inference: one flow per element with z ~ N(0, I); writes the ``pred_flow`` keys."""
+        ctx = self.encode_context(tensordict)
+        z = self.sample_prior(ctx.batch_size, ctx.image.device, generator)
+        pred = self.decode(ctx, z)
+        tensordict.set(PRED_POINTS, pred.points)
+        tensordict.set(PRED_SCALE, pred.scale)
+        tensordict.set(PRED_DIRECTION, pred.direction)
+        return tensordict
+
+    @torch.no_grad()
+    def generate(
+        self, tensordict: TensorDictBase, num_samples: int, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """``num_samples`` flows per element, B×N×V×L×K×2 px, decoded in one batched call of B·N latents."""
+        if num_samples < 1:
+            raise InputError(f"generate: num_samples must be >= 1, got {num_samples}")
+        ctx = self.encode_context(tensordict).repeat(num_samples)
+        z = self.sample_prior(ctx.batch_size, ctx.image.device, generator)
+        points = self.decode(ctx, z).points
+        return points.view(-1, num_samples, *points.shape[1:])
+
+
+def make_action_module(cfg: ActionConfig, shapes: ActionShapes) -> TensorDictModuleBase:
+    """The action module of ``cfg.variant``: :class:`FlowCVAE` (cvae, abs, noaux) or ``FlowDiffusion``."""
+    if cfg.variant not in VARIANTS:
+        raise InputError(f"action.variant={cfg.variant!r}; expected one of {VARIANTS}")
+    if cfg.variant == "diffusion":
+        from flip_rl.modules.action_diffusion import FlowDiffusion
+
+        return FlowDiffusion(cfg, shapes)
+    return FlowCVAE(cfg, shapes)

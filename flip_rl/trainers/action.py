@@ -1,0 +1,188 @@
+"""Training and evaluation of the action module (``flip-rl train action`` / ``flip-rl eval action``).
+
+    result = train(cfg, store, run_dir)            # checkpoints in run_dir/ckpt (EMA kept), CSV logs
+    metrics = evaluate(cfg, store, run_dir)        # ADE / LTDR on held-out episodes, printed
+    module = load_action_module(run_dir)           # the EMA module, rebuilt from the checkpoint's config
+
+``cfg`` is a :class:`~flip_rl.config.FlipConfig` (its ``action`` section is used); ``store`` is a ClipStore,
+any object with ``.sample(batch_size, split, generator=None)`` and ``.meta``, or the path of a store.
+Validation samples fixed batches from the ``val`` split (held-out episodes) and draws z from the prior.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from torch import nn
+
+from flip_rl.config import ActionConfig, config_from_dict
+from flip_rl.data.schema import FLOW_POINTS, HISTORY_PIXELS, LANGUAGE_EMBEDDING
+from flip_rl.errors import InputError
+from flip_rl.io import write_text_atomic
+from flip_rl.metrics.flow import best_of_n_metrics, flow_metrics
+from flip_rl.modules.action import ActionShapes, make_action_module
+from flip_rl.objectives.action import make_action_loss
+from flip_rl.trainers.checkpoint import CheckpointError, load_checkpoint, read_meta
+from flip_rl.trainers.trainer import Trainer
+
+NAME = "action"
+
+
+def open_store(store: Any, cfg: Any) -> Any:
+    """A ClipStore from a path (shapes from ``cfg``), or the given store-like object itself."""
+    if hasattr(store, "sample"):
+        return store
+    path = Path(store)
+    if not path.exists():
+        raise InputError(f"clip store {str(path)!r}: no such directory (make one with `flip-rl annotate`)")
+    from flip_rl.data.store import ClipStore
+
+    return ClipStore.open(
+        path, history=cfg.data.history, future=cfg.annotate.horizon, action_horizon=cfg.policy.action_horizon
+    )
+
+
+def shapes_from_store(store: Any) -> ActionShapes:
+    """The action module's data shapes, read from one sampled training batch."""
+    batch = store.sample(1, split="train")
+    pixels, points, lang = batch.get(HISTORY_PIXELS), batch.get(FLOW_POINTS), batch.get(LANGUAGE_EMBEDDING)
+    return ActionShapes(
+        history=int(pixels.shape[1]),
+        horizon=int(points.shape[2]),
+        views=int(points.shape[1]),
+        embedding_dim=int(lang.shape[-1]),
+    )
+
+
+def _arch_config(acfg: ActionConfig, shapes: ActionShapes) -> dict[str, Any]:
+    """What a checkpoint needs to rebuild the module (training settings excluded, so resuming may extend)."""
+    arch = {k: v for k, v in dataclasses.asdict(acfg).items() if k != "train"}
+    return {"action": arch, "shapes": dataclasses.asdict(shapes)}
+
+
+def validation_batches(
+    store: Any, acfg: ActionConfig, split: str = "val", seed: int = 0
+) -> list[TensorDictBase]:
+    """``acfg.val_batches`` fixed batches of held-out samples (the same ones at every validation)."""
+    g = torch.Generator().manual_seed(seed)
+    return [
+        store.sample(acfg.train.batch_size, split=split, generator=g) for _ in range(max(1, acfg.val_batches))
+    ]
+
+
+@torch.no_grad()
+def evaluate_module(
+    module: nn.Module,
+    batches: list[TensorDictBase],
+    num_samples: int = 1,
+    threshold_px: float = 1.0,
+    seed: int = 0,
+    device: str | torch.device = "cpu",
+) -> dict[str, float]:
+    """Flow metrics of prior samples over ``batches``: one sample each, plus oracle best-of-N when N > 1.
+
+    Metrics are computed over the concatenation of all batches (not averaged per batch); the visibility
+    mask is not applied (tracks are scored where the tracker put them, visible or not). Also returns
+    ``ms_per_sample``, the wall time of :meth:`generate` per generated flow.
+    """
+    module.eval()
+    g = torch.Generator(device=device).manual_seed(seed)
+    preds, samples, gts, seconds, count = [], [], [], 0.0, 0
+    for batch in batches:
+        batch = batch.to(device)
+        t0 = time.perf_counter()
+        flows = module.generate(batch, num_samples, generator=g)  # B×N×V×L×K×2
+        seconds += time.perf_counter() - t0
+        count += flows.shape[0] * flows.shape[1]
+        preds.append(flows[:, 0].cpu())
+        samples.append(flows.cpu())
+        gts.append(batch.get(FLOW_POINTS).float().cpu())
+    pred, gt = torch.cat(preds), torch.cat(gts)
+    out = flow_metrics(pred, gt, threshold_px)
+    if num_samples > 1:
+        out.update(best_of_n_metrics(torch.cat(samples), gt, threshold_px))
+    out["ms_per_sample"] = 1000.0 * seconds / max(count, 1)
+    return out
+
+
+def train(cfg: Any, store: Any, run_dir: str | Path, progress: bool = True) -> dict[str, Any]:
+    """Train ``cfg.action`` on ``store``'s train split, validating on its val split; returns the summary."""
+    acfg: ActionConfig = cfg.action
+    store = open_store(store, cfg)
+    shapes = shapes_from_store(store)
+    torch.manual_seed(acfg.train.seed)
+    module = make_action_module(acfg, shapes)
+    loss = make_action_loss(module)
+    val = validation_batches(store, acfg, seed=acfg.train.seed)
+
+    def validate(ema: nn.Module) -> dict[str, float]:
+        return evaluate_module(
+            ema, val, acfg.eval_samples, acfg.moving_threshold_px, acfg.train.seed, acfg.train.device
+        )
+
+    trainer = Trainer(
+        NAME,
+        module,
+        loss,
+        lambda bs: store.sample(bs, split="train"),
+        acfg.train,
+        run_dir,
+        config=_arch_config(acfg, shapes),
+        validate=validate,
+        progress=progress,
+    )
+    result = trainer.train()
+    result["ckpt"] = str(trainer.ckpt.latest())
+    result["parameters"] = sum(p.numel() for p in module.parameters())
+    return result
+
+
+def _checkpoint_path(ckpt: str | Path) -> Path:
+    path = Path(ckpt)
+    if (path / "ckpt").is_dir() and not (path / "latest").exists() and not (path / "meta.json").exists():
+        path = path / "ckpt"  # a run directory
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such checkpoint directory")
+    return path
+
+
+def load_action_module(ckpt: str | Path, device: str | torch.device = "cpu") -> nn.Module:
+    """The EMA action module of a checkpoint (a run dir, its ``ckpt/`` or one ``step_*`` dir), in eval mode."""
+    path = _checkpoint_path(ckpt)
+    meta = read_meta(path)
+    saved = meta.get("config", {})
+    if "action" not in saved or "shapes" not in saved:
+        raise CheckpointError(f"{path}: not an action-module checkpoint (config has {sorted(saved)})")
+    acfg = config_from_dict(ActionConfig, saved["action"])
+    module = make_action_module(acfg, ActionShapes(**saved["shapes"]))
+    load_checkpoint(path, {"ema": module}, map_location=device)
+    return module.to(device).eval()
+
+
+def evaluate(cfg: Any, store: Any, ckpt: str | Path, out_dir: str | Path | None = None) -> dict[str, Any]:
+    """Metrics of a checkpoint on ``store``'s held-out episodes (printed; JSON in ``out_dir`` if given)."""
+    if store is None:
+        raise InputError("eval action: --store is required (the held-out episodes to score)")
+    acfg: ActionConfig = cfg.action
+    module = load_action_module(ckpt, acfg.train.device)
+    store = open_store(store, cfg)
+    batches = validation_batches(store, acfg, seed=acfg.train.seed)
+    metrics = evaluate_module(
+        module, batches, acfg.eval_samples, acfg.moving_threshold_px, acfg.train.seed, acfg.train.device
+    )
+    result = {"ckpt": str(ckpt), "variant": module.cfg.variant, **metrics}
+    print(
+        f"action [{module.cfg.variant}] held-out: ADE(moving) {metrics['ade_moving']:.3f} px, "
+        f"LTDR(moving) {metrics['ltdr_moving']:.3f}, ADE(all) {metrics['ade_all']:.3f} px, "
+        f"{metrics['ms_per_sample']:.2f} ms/sample"
+    )
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        write_text_atomic(Path(out_dir) / "action_eval.json", json.dumps(result, indent=2))
+    return result
