@@ -75,14 +75,14 @@ class AutoencoderConfig:
     pretrained_path: str | None = None  # a diffusers AutoencoderKL folder (kind=pretrained)
     latent_channels: int = 4
     # one entry per resolution level; len - 1 downsamplings (3 levels: 64 px → 16×16 latents)
-    block_out_channels: list[int] = field(default_factory=lambda: [32, 64, 64])
+    block_out_channels: list[int] = field(default_factory=lambda: [16, 32, 64])
     layers_per_block: int = 1
     norm_num_groups: int = 16
     mid_attention: bool = False  # the mid-block self-attention of AutoencoderKL
     kl_weight: float = 1e-6  # β of the KL term (recon is MSE on [-1, 1] pixels)
     scale_batches: int = 8  # batches of frames used to estimate the latent shift/scale (unit variance)
     val_batches: int = 2
-    train: TrainConfig = _train(steps=300, batch_size=32, lr=3e-4)
+    train: TrainConfig = _train(steps=300, batch_size=16, lr=1e-3)
 
 
 @dataclass
@@ -253,7 +253,8 @@ class PlannerConfig:
     replace_every: int = 1  # every this many steps the lowest-return beam is overwritten by the highest
     gamma: float = 0.98  # plans are scored by their discounted return sum_t gamma^t V(clip_t)
     use_value: bool = True  # False: FLIP-NV (candidates and the final beam picked at random)
-    num_inference_steps: int = 10  # DDIM steps of the dynamics module while planning
+    num_inference_steps: int = 10  # sampling steps of the dynamics module while planning
+    sampler: str = "ddim"  # ddim | dpmsolver | ddpm (ancestral, as the official FLIP planner, 500 steps)
     seed: int = 0  # base of the per-candidate seeds (batched and loop planners draw identical noise)
     amp_dtype: str = "none"  # none | bf16 | fp16: autocast of the module calls (bf16 is for GPUs)
     compile: bool = False  # torch.compile the modules' networks

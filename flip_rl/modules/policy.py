@@ -1,0 +1,487 @@
+"""The plan-conditioned diffusion policy: observation history + language + plan → a chunk of robot actions.
+
+Diffusion Policy (Chi et al.) with FLIP's plan as extra condition. A chunk of ``Ta`` actions (B×Ta×7,
+normalised to [-1, 1] with min/max statistics of the training data) is denoised by a small transformer:
+
+    context tokens  = [language, proprio (h), history images (h·V·n), flow tracks (V·K), video plan (L'·V·n)]
+                      each with a type / time / view code, mixed by ``context_depth`` transformer layers
+    action tokens   = Linear(noisy action) + position code                                 B×Ta×D
+    denoiser        = ``depth`` AdaLN-Zero blocks: self-attention over the chunk, cross-attention to the
+                      context tokens; AdaLN conditioning c = MLP(diffusion timestep) + MLP(language)
+    output          = the noise (``prediction_type="epsilon"``), the clean chunk ("sample") or v
+
+Training uses diffusers' ``DDPMScheduler`` (``train_timesteps``, ``squaredcos_cap_v2``); acting uses
+``DDIMScheduler`` with ``inference_steps`` steps from the same schedule; the context is encoded once per
+call and reused by every denoising step. Variants: ``dp`` reads no plan, ``f`` the flow plan
+(B×V×L×K×2 pixel tracks), ``v`` the video plan (B×L×V×3×H×W uint8, first L frames), ``fv`` both.
+
+The plan keys are configurable: training reads the ground-truth annotations (``("flow","points")``,
+``("future","pixels")``); :meth:`PlanConditionedDiffusionPolicy.for_planner` returns the same network
+reading the planner's ``("plan","flow")`` / ``("plan","video")``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+import torch.nn.functional as F
+from diffusers import DDIMScheduler, DDPMScheduler
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+from torch import nn
+
+from flip_rl.config import PolicyConfig
+from flip_rl.data.schema import (
+    ACTION,
+    ACTION_DIM,
+    HISTORY_PIXELS,
+    HISTORY_PROPRIO,
+    LANGUAGE_EMBEDDING,
+)
+from flip_rl.errors import InputError
+from flip_rl.modules.blocks import (
+    AdaLNZeroBlock,
+    AdaLNZeroFinalLayer,
+    PatchEmbed,
+    Transformer,
+    fourier_point_features,
+    sincos_embed_1d,
+    sincos_embed_2d,
+)
+
+VARIANTS = ("dp", "f", "v", "fv")
+PLANNER_FLOW = ("plan", "flow")
+PLANNER_VIDEO = ("plan", "video")
+
+
+@dataclass
+class PolicyDims:
+    """Data shapes the policy is built for (saved with the checkpoint)."""
+
+    history: int  # h, frames of image / proprio history
+    views: int  # V
+    image_size: int  # H = W, pixels
+    proprio_dim: int  # P
+    embedding_dim: int  # E, language embedding width
+    plan_horizon: int  # L, frames of the flow / video plan
+    num_points: int  # K, tracked points per view
+    action_horizon: int = 16  # Ta
+    action_dim: int = ACTION_DIM
+
+    @classmethod
+    def from_sample(cls, td: TensorDictBase, flow_key: Any = ("flow", "points")) -> PolicyDims:
+        """Read the dims off a model-sample batch (layout of :mod:`flip_rl.data.schema`)."""
+        pix = td.get(HISTORY_PIXELS)
+        if pix.dim() != 6:
+            raise InputError(f"{HISTORY_PIXELS}: expected B×h×V×3×H×W, got shape {tuple(pix.shape)}")
+        flow = td.get(tuple(flow_key) if isinstance(flow_key, list) else flow_key)
+        act = td.get(ACTION)
+        return cls(
+            history=pix.shape[1],
+            views=pix.shape[2],
+            image_size=pix.shape[-1],
+            proprio_dim=td.get(HISTORY_PROPRIO).shape[-1],
+            embedding_dim=td.get(LANGUAGE_EMBEDDING).shape[-1],
+            plan_horizon=flow.shape[2],
+            num_points=flow.shape[3],
+            action_horizon=act.shape[1],
+            action_dim=act.shape[2],
+        )
+
+
+def _key(k: Any) -> Any:
+    """Config keys are lists of strings; tensordict nested keys are tuples."""
+    if isinstance(k, (list, tuple)):
+        return tuple(k) if len(k) > 1 else k[0]
+    return k
+
+
+class ActionNormalizer(nn.Module):
+    """Per-dimension min/max → [-1, 1] map of actions (buffers, so they travel with the checkpoint).
+
+    A dimension whose range is below ``eps`` (e.g. an unused rotation) maps to 0 and back to its minimum.
+    """
+
+    def __init__(self, action_dim: int = ACTION_DIM, eps: float = 1e-4):
+        super().__init__()
+        self.eps = eps
+        self.register_buffer("low", -torch.ones(action_dim))
+        self.register_buffer("high", torch.ones(action_dim))
+
+    def set_stats(self, low: torch.Tensor, high: torch.Tensor) -> None:
+        low, high = torch.as_tensor(low, dtype=torch.float32), torch.as_tensor(high, dtype=torch.float32)
+        if low.shape != self.low.shape or high.shape != self.high.shape:
+            raise InputError(f"action stats: expected low/high of shape {tuple(self.low.shape)}")
+        if not (torch.isfinite(low).all() and torch.isfinite(high).all()) or (high < low).any():
+            raise InputError(f"action stats: need finite low <= high, got low={low}, high={high}")
+        self.low.copy_(low)
+        self.high.copy_(high)
+
+    def _scale(self) -> tuple[torch.Tensor, torch.Tensor]:
+        span = self.high - self.low
+        valid = span > self.eps
+        return torch.where(valid, span, torch.ones_like(span)), valid
+
+    def normalize(self, action: torch.Tensor) -> torch.Tensor:
+        """Env units (...×A) → [-1, 1] (values outside the training range map outside it)."""
+        span, valid = self._scale()
+        x = (action - self.low) / span * 2 - 1
+        return torch.where(valid, x, torch.zeros_like(x))
+
+    def unnormalize(self, x: torch.Tensor) -> torch.Tensor:
+        """[-1, 1] (...×A) → env units."""
+        span, valid = self._scale()
+        a = (x + 1) / 2 * span + self.low
+        return torch.where(valid, a, self.low.expand_as(a))
+
+
+def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | None = None) -> torch.Tensor:
+    """Shift each sample's images (B×N×C×H×W, float) by one random integer offset in [-pad, pad] (edge pad)."""
+    if pad <= 0:
+        return images
+    b, n, c, h, w = images.shape
+    x = F.pad(images.reshape(b, n * c, h, w), (pad, pad, pad, pad), mode="replicate")
+    off = torch.randint(0, 2 * pad + 1, (b, 2), generator=generator).to(images.device)
+    rows = (off[:, 0, None] + torch.arange(h, device=images.device))[:, None, :, None]  # B×1×H×1
+    cols = (off[:, 1, None] + torch.arange(w, device=images.device))[:, None, None, :]  # B×1×1×W
+    x = torch.gather(x, 2, rows.expand(b, n * c, h, x.shape[-1]))
+    x = torch.gather(x, 3, cols.expand(b, n * c, h, w))
+    return x.reshape(b, n, c, h, w)
+
+
+class ImageEncoder(nn.Module):
+    """Images (N×3×H×W in [-1, 1]) → N×(t·t)×D tokens: patch stem, two GroupNorm conv layers, average pool."""
+
+    def __init__(self, dim: int, patch: int, tokens: int, image_size: int):
+        super().__init__()
+        if image_size % patch:
+            raise InputError(f"policy.image_patch={patch} must divide the image size {image_size}")
+        grid = image_size // patch
+        if tokens > grid:
+            raise InputError(f"policy.image_tokens={tokens} exceeds the patch grid {grid}×{grid}")
+        groups = math.gcd(8, dim)
+        self.stem = PatchEmbed(3, dim, patch)
+        self.grid = grid
+        self.tokens = tokens
+        self.convs = nn.Sequential(
+            nn.GroupNorm(groups, dim),
+            nn.SiLU(),
+            nn.Conv2d(dim, dim, 3, padding=1),
+            nn.GroupNorm(groups, dim),
+            nn.SiLU(),
+            nn.Conv2d(dim, dim, 3, padding=1),
+        )
+        self.register_buffer("pos", sincos_embed_2d(tokens, tokens, dim), persistent=False)
+
+    def forward(self, images: torch.Tensor) -> torch.Tensor:
+        n = images.shape[0]
+        x = self.stem(images).transpose(1, 2).reshape(n, -1, self.grid, self.grid)
+        x = x + self.convs(x)
+        x = F.adaptive_avg_pool2d(x, self.tokens).flatten(2).transpose(1, 2)
+        return x + self.pos
+
+
+class PolicyNetwork(nn.Module):
+    """The learned parts: condition encoder (images, proprio, language, plan) and the action denoiser.
+
+    ``encode(...)`` → (context B×M×D, language code B×D); ``denoise(x, t, context, lang)`` → B×Ta×A.
+    """
+
+    def __init__(self, cfg: PolicyConfig, dims: PolicyDims):
+        super().__init__()
+        if cfg.variant not in VARIANTS:
+            raise InputError(f"policy.variant={cfg.variant!r}; expected one of {VARIANTS}")
+        d = cfg.hidden
+        self.cfg, self.dims = cfg, dims
+        self.use_flow = "f" in cfg.variant
+        self.use_video = "v" in cfg.variant
+        self.image = ImageEncoder(d, cfg.image_patch, cfg.image_tokens, dims.image_size)
+        self.view_embed = nn.Parameter(torch.zeros(dims.views, d))
+        # token-type codes: 0 language, 1 proprio, 2 history image, 3 flow, 4 video
+        self.type_embed = nn.Parameter(torch.zeros(5, d))
+        nn.init.normal_(self.view_embed, std=0.02)
+        nn.init.normal_(self.type_embed, std=0.02)
+        self.language = nn.Linear(dims.embedding_dim, d)
+        self.proprio = nn.Linear(dims.proprio_dim, d) if cfg.use_proprio else None
+        if self.use_flow:
+            l_ = dims.plan_horizon
+            flow_in = (2 + 4 * cfg.point_freqs) + 2 * (l_ - 1) + (l_ if cfg.use_flow_visibility else 0)
+            self.flow = nn.Sequential(nn.Linear(flow_in, d), nn.GELU(approximate="tanh"), nn.Linear(d, d))
+        self.context = Transformer(d, cfg.context_depth, cfg.heads, cfg.mlp_ratio)
+        self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+        self.lang_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+        self.action_in = nn.Linear(dims.action_dim, d)
+        self.register_buffer(
+            "action_pos", sincos_embed_1d(torch.arange(dims.action_horizon), d), persistent=False
+        )
+        self.blocks = nn.ModuleList(
+            [
+                AdaLNZeroBlock(d, cfg.heads, d, cfg.mlp_ratio, cross_attention=True, context_dim=d)
+                for _ in range(cfg.depth)
+            ]
+        )
+        self.final = AdaLNZeroFinalLayer(d, d, dims.action_dim)
+
+    # -- condition -------------------------------------------------------------------------------
+    def video_frames(self, num_frames: int) -> list[int]:
+        """Indices of the video-plan frames used: every ``video_stride``-th of the first L, the last kept."""
+        idx = list(range(self.cfg.video_stride - 1, num_frames, self.cfg.video_stride))
+        if not idx or idx[-1] != num_frames - 1:
+            idx.append(num_frames - 1)
+        return idx
+
+    def _images(self, pix: torch.Tensor, times: torch.Tensor, kind: int) -> torch.Tensor:
+        """B×T×V×3×H×W float in [-1, 1] → B×(T·V·n)×D with time, view and type codes."""
+        b, t, v = pix.shape[:3]
+        tok = self.image(pix.flatten(0, 2))  # (B·T·V)×n×D
+        tok = tok.view(b, t, v, -1, tok.shape[-1])
+        tcode = sincos_embed_1d(times.to(pix.device), tok.shape[-1])  # T×D
+        tok = tok + tcode[None, :, None, None] + self.view_embed[None, None, :, None] + self.type_embed[kind]
+        return tok.flatten(1, 3)
+
+    def _flow_tokens(self, points: torch.Tensor, visible: torch.Tensor | None) -> torch.Tensor:
+        """B×V×L×K×2 pixel tracks → B×(V·K)×D: Fourier code of the start point + scaled displacements."""
+        b, v, l_, k, _ = points.shape
+        size = float(self.dims.image_size)
+        start = fourier_point_features(points[:, :, 0], (self.dims.image_size,) * 2, self.cfg.point_freqs)
+        disp = (points[:, :, 1:] - points[:, :, :1]) / size * 4  # B×V×(L-1)×K×2, ~unit scale
+        feats = [start, disp.permute(0, 1, 3, 2, 4).reshape(b, v, k, 2 * (l_ - 1))]
+        if self.cfg.use_flow_visibility:
+            vis = torch.ones(b, v, l_, k, device=points.device) if visible is None else visible.float()
+            feats.append(vis.permute(0, 1, 3, 2))
+        tok = self.flow(torch.cat(feats, -1))
+        tok = tok + self.view_embed[None, :, None] + self.type_embed[3]
+        return tok.flatten(1, 2)
+
+    def encode(
+        self,
+        history_pixels: torch.Tensor,
+        history_proprio: torch.Tensor,
+        language: torch.Tensor,
+        flow: torch.Tensor | None = None,
+        flow_visible: torch.Tensor | None = None,
+        video: torch.Tensor | None = None,
+        augment: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Condition tokens B×M×D and the language code B×D. Pixels are uint8 (or float in [0, 255]).
+
+        ``augment``: randomly shift the history images by up to ``random_shift`` pixels (training only).
+        """
+        d = self.dims
+        b = history_pixels.shape[0]
+        _check_shape(HISTORY_PIXELS, history_pixels, (b, d.history, d.views, 3, d.image_size, d.image_size))
+        _check_shape(LANGUAGE_EMBEDDING, language, (b, d.embedding_dim))
+        lang = self.language(language.float())
+        tokens = [lang[:, None] + self.type_embed[0]]
+        if self.proprio is not None:
+            _check_shape(HISTORY_PROPRIO, history_proprio, (b, d.history, d.proprio_dim))
+            times = sincos_embed_1d(
+                torch.arange(d.history, device=lang.device) - (d.history - 1), lang.shape[-1]
+            )
+            tokens.append(self.proprio(history_proprio.float()) + times + self.type_embed[1])
+        hist = history_pixels.float() / 127.5 - 1
+        if augment and self.cfg.random_shift > 0:
+            hist = random_shift(hist.flatten(1, 2), self.cfg.random_shift, generator).view_as(hist)
+        tokens.append(self._images(hist, torch.arange(d.history) - (d.history - 1), kind=2))
+        if self.use_flow:
+            if flow is None:
+                raise InputError(f"policy variant {self.cfg.variant!r} needs a flow plan")
+            _check_shape("flow plan", flow, (b, d.views, d.plan_horizon, d.num_points, 2))
+            tokens.append(self._flow_tokens(flow.float(), flow_visible))
+        if self.use_video:
+            if video is None:
+                raise InputError(f"policy variant {self.cfg.variant!r} needs a video plan")
+            if video.dim() != 6 or video.shape[0] != b or video.shape[1] < d.plan_horizon:
+                raise InputError(
+                    f"video plan: expected B×F×V×3×H×W with F >= {d.plan_horizon}, got {tuple(video.shape)}"
+                )
+            _check_shape("video plan", video[:, :1], (b, 1, d.views, 3, d.image_size, d.image_size))
+            idx = self.video_frames(d.plan_horizon)
+            frames = video[:, idx].float() / 127.5 - 1
+            tokens.append(self._images(frames, torch.tensor(idx) + 1, kind=4))
+        context = self.context(torch.cat(tokens, dim=1))
+        return context, lang
+
+    # -- denoiser --------------------------------------------------------------------------------
+    def denoise(
+        self, noisy: torch.Tensor, timestep: torch.Tensor, context: torch.Tensor, lang: torch.Tensor
+    ) -> torch.Tensor:
+        """Noisy normalised chunk B×Ta×A, timestep B (int) → model output B×Ta×A."""
+        b = noisy.shape[0]
+        timestep = (
+            torch.as_tensor(timestep, device=noisy.device).expand(b) if timestep.dim() == 0 else timestep
+        )
+        c = self.time_mlp(sincos_embed_1d(timestep, context.shape[-1])) + self.lang_mlp(lang)
+        x = self.action_in(noisy) + self.action_pos
+        for block in self.blocks:
+            x = block(x, c, context)
+        return self.final(x, c)
+
+
+def _get(td: TensorDictBase, key: Any, what: str = "input") -> torch.Tensor:
+    value = td.get(key, None)
+    if value is None:
+        raise InputError(
+            f"policy {what} {key!r} is missing from the tensordict (keys: {list(td.keys(True, True))})"
+        )
+    return value
+
+
+def _check_shape(name: Any, x: torch.Tensor, expected: tuple[int, ...]) -> None:
+    if tuple(x.shape) != tuple(expected):
+        raise InputError(f"{name}: expected shape {tuple(expected)}, got {tuple(x.shape)}")
+
+
+def make_schedulers(cfg: PolicyConfig) -> tuple[DDPMScheduler, DDIMScheduler]:
+    """The training DDPM scheduler and the inference DDIM scheduler over the same noise schedule."""
+    common = dict(
+        num_train_timesteps=cfg.train_timesteps,
+        beta_schedule=cfg.beta_schedule,
+        clip_sample=True,
+        prediction_type=cfg.prediction_type,
+    )
+    ddpm = DDPMScheduler(**common)
+    ddim = DDIMScheduler(
+        **common, set_alpha_to_one=True, steps_offset=0, timestep_spacing=cfg.timestep_spacing
+    )
+    return ddpm, ddim
+
+
+class PlanConditionedDiffusionPolicy(TensorDictModuleBase):
+    """TensorDict policy: reads history pixels / proprio, language and the plan, writes an action chunk.
+
+    in_keys: ``("history","pixels")`` B×h×V×3×H×W uint8, ``("history","proprio")`` B×h×P,
+    ``"language_embedding"`` B×E, and per variant the flow plan B×V×L×K×2 (``flow_key``, pixel units)
+    and/or the video plan B×F×V×3×H×W uint8 (``video_key``, first L frames used).
+    out_keys: ``"action"`` B×Ta×7 in env units (DDIM with ``inference_steps`` steps).
+
+    Args:
+        cfg: :class:`PolicyConfig`.
+        dims: :class:`PolicyDims` of the data.
+        network: share an existing :class:`PolicyNetwork` (and normaliser) instead of building one.
+        normalizer: the :class:`ActionNormalizer` to share with ``network``.
+        flow_key / video_key: override the config's plan keys (nested keys).
+    """
+
+    def __init__(
+        self,
+        cfg: PolicyConfig,
+        dims: PolicyDims,
+        network: PolicyNetwork | None = None,
+        normalizer: ActionNormalizer | None = None,
+        flow_key: Any = None,
+        video_key: Any = None,
+        action_key: Any = ACTION,
+    ):
+        super().__init__()
+        if dims.action_horizon != cfg.action_horizon:
+            raise InputError(
+                f"policy.action_horizon={cfg.action_horizon} but the data has chunks of {dims.action_horizon}"
+            )
+        self.cfg, self.dims = cfg, dims
+        self.network = network if network is not None else PolicyNetwork(cfg, dims)
+        self.normalizer = normalizer if normalizer is not None else ActionNormalizer(dims.action_dim)
+        self.train_scheduler, self.inference_scheduler = make_schedulers(cfg)
+        self.flow_key = _key(flow_key if flow_key is not None else cfg.flow_key)
+        self.flow_visible_key = _key(cfg.flow_visible_key) if cfg.use_flow_visibility else None
+        self.video_key = _key(video_key if video_key is not None else cfg.video_key)
+        self.action_key = action_key
+        keys: list[Any] = [HISTORY_PIXELS, LANGUAGE_EMBEDDING]
+        if cfg.use_proprio:
+            keys.append(HISTORY_PROPRIO)
+        if self.network.use_flow:
+            keys.append(self.flow_key)
+            if self.flow_visible_key is not None:
+                keys.append(self.flow_visible_key)
+        if self.network.use_video:
+            keys.append(self.video_key)
+        self.in_keys = keys
+        self.out_keys = [action_key]
+
+    def with_keys(self, flow_key: Any = None, video_key: Any = None) -> PlanConditionedDiffusionPolicy:
+        """The same network and normaliser (shared parameters) reading the plan from other keys."""
+        return PlanConditionedDiffusionPolicy(
+            self.cfg,
+            self.dims,
+            network=self.network,
+            normalizer=self.normalizer,
+            flow_key=flow_key if flow_key is not None else self.flow_key,
+            video_key=video_key if video_key is not None else self.video_key,
+            action_key=self.action_key,
+        )
+
+    def for_planner(self) -> PlanConditionedDiffusionPolicy:
+        """Shared-weight view reading the planner's ``("plan","flow")`` and ``("plan","video")``."""
+        return self.with_keys(flow_key=PLANNER_FLOW, video_key=PLANNER_VIDEO)
+
+    def encode(self, td: TensorDictBase, augment: bool = False, generator: torch.Generator | None = None):
+        """Context tokens and language code of a batch (see :meth:`PolicyNetwork.encode`)."""
+        net = self.network
+        return net.encode(
+            _get(td, HISTORY_PIXELS),
+            _get(td, HISTORY_PROPRIO) if self.cfg.use_proprio else None,
+            _get(td, LANGUAGE_EMBEDDING),
+            flow=_get(td, self.flow_key, "flow plan") if net.use_flow else None,
+            flow_visible=_get(td, self.flow_visible_key) if self.flow_visible_key is not None else None,
+            video=_get(td, self.video_key, "video plan") if net.use_video else None,
+            augment=augment,
+            generator=generator,
+        )
+
+    def predict(
+        self,
+        td: TensorDictBase,
+        noisy: torch.Tensor,
+        timestep: torch.Tensor,
+        augment: bool = False,
+        generator: torch.Generator | None = None,
+    ) -> torch.Tensor:
+        """Model output (noise / sample / v) for a noisy normalised chunk B×Ta×A at timesteps B."""
+        context, lang = self.encode(td, augment=augment, generator=generator)
+        return self.network.denoise(noisy, timestep, context, lang)
+
+    @torch.no_grad()
+    def sample(
+        self, td: TensorDictBase, steps: int | None = None, generator: torch.Generator | None = None
+    ) -> torch.Tensor:
+        """DDIM sampling: an action chunk B×Ta×A in env units."""
+        steps = self.cfg.inference_steps if steps is None else int(steps)
+        if not 1 <= steps <= self.cfg.train_timesteps:
+            raise InputError(f"DDIM steps={steps}; expected 1..{self.cfg.train_timesteps}")
+        context, lang = self.encode(td)
+        b = context.shape[0]
+        x = torch.randn(
+            b, self.dims.action_horizon, self.dims.action_dim, generator=generator, device="cpu"
+        ).to(context.device)
+        sched = self.inference_scheduler
+        sched.set_timesteps(steps)
+        for t in sched.timesteps:
+            out = self.network.denoise(x, t.to(context.device).expand(b), context, lang)
+            x = sched.step(out, int(t), x).prev_sample
+        return self.normalizer.unnormalize(x.clamp(-1, 1))
+
+    def forward(self, tensordict: TensorDictBase, generator: torch.Generator | None = None, **kwargs):
+        chunk = self.sample(tensordict, generator=generator)
+        tensordict.set(self.action_key, chunk)
+        return tensordict
+
+    def describe(self) -> dict[str, Any]:
+        """JSON-able description (config + dims) from which :func:`build_policy` rebuilds it."""
+        return {"policy": dataclasses.asdict(self.cfg), "dims": dataclasses.asdict(self.dims)}
+
+
+def build_policy(description: dict[str, Any]) -> PlanConditionedDiffusionPolicy:
+    """Rebuild an (untrained) policy from :meth:`PlanConditionedDiffusionPolicy.describe`'s output."""
+    from flip_rl.config import config_from_dict
+
+    try:
+        cfg = config_from_dict(PolicyConfig, description["policy"])
+        dims = PolicyDims(**description["dims"])
+    except (KeyError, TypeError) as e:
+        raise InputError(f"policy description: expected keys 'policy' and 'dims' ({e})") from e
+    return PlanConditionedDiffusionPolicy(cfg, dims)

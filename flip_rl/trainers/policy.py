@@ -1,0 +1,249 @@
+"""Training and offline evaluation of the plan-conditioned diffusion policy.
+
+    summary = train(cfg, "store", "runs/tiny/policy")        # checkpoints in runs/tiny/policy/ckpt
+    policy = load_policy("runs/tiny/policy/ckpt")            # EMA weights + action normaliser
+    metrics = evaluate(cfg, "store", "runs/tiny/policy/ckpt") # action MSE on held-out chunks, per DDIM steps
+
+The plan conditions come from the store's ground-truth annotations (flow tracks, future frames).
+Actions are normalised with min/max statistics of the store's action-labelled training rows; the
+statistics live in the policy's buffers and so travel with every checkpoint (and its EMA copy).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import time
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDictBase
+from tqdm.auto import tqdm
+
+from flip_rl.config import FlipConfig, PolicyConfig, config_from_dict
+from flip_rl.data.schema import ACTION, ACTION_MASK
+from flip_rl.errors import InputError
+from flip_rl.io import write_text_atomic
+from flip_rl.modules.policy import PlanConditionedDiffusionPolicy, PolicyDims
+from flip_rl.objectives.policy import PolicyDiffusionLoss
+from flip_rl.trainers.checkpoint import CheckpointError, load_checkpoint, read_meta
+from flip_rl.trainers.trainer import Trainer
+
+# PolicyConfig fields that do not change the network: free to differ between training and use.
+RUNTIME_FIELDS = ("train", "n_action_steps", "inference_steps", "eval_batches", "eval_steps_sweep")
+
+
+def open_store(cfg: FlipConfig, store: Any):
+    """A ClipStore for the policy (history h, future L frames, chunks of Ta actions); objects pass through."""
+    if not isinstance(store, (str, Path)):
+        return store
+    from flip_rl.data.store import ClipStore
+
+    return ClipStore.open(
+        str(store),
+        history=cfg.data.history,
+        future=cfg.annotate.horizon,
+        action_horizon=cfg.policy.action_horizon,
+    )
+
+
+def action_stats(store: Any, split: str = "train") -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-dimension min and max (A each) of the action-labelled rows of ``split``'s episodes."""
+    low = high = None
+    ids = list(store.episode_ids(split))
+    for eid in tqdm(ids, desc="action stats", disable=len(ids) < 50):
+        rows = store.episode(eid)
+        if ACTION not in rows.keys():
+            continue
+        act = rows.get(ACTION).float().reshape(-1, rows.get(ACTION).shape[-1])
+        mask = rows.get(ACTION_MASK, None)
+        if mask is not None:
+            act = act[mask.reshape(-1).bool()]
+        if act.numel() == 0:
+            continue
+        lo, hi = act.min(0).values, act.max(0).values
+        low = lo if low is None else torch.minimum(low, lo)
+        high = hi if high is None else torch.maximum(high, hi)
+    if low is None:
+        raise InputError(f"clip store: no action-labelled rows in split {split!r}; the policy needs actions")
+    return low, high
+
+
+def architecture(policy: PlanConditionedDiffusionPolicy) -> dict[str, Any]:
+    """The checkpointed description: network config (without runtime fields) and data dims."""
+    desc = policy.describe()
+    desc["policy"] = {k: v for k, v in desc["policy"].items() if k not in RUNTIME_FIELDS}
+    return desc
+
+
+def _val_batches(cfg: FlipConfig, store: Any, n_batches: int, batch_size: int) -> list[TensorDictBase]:
+    split = "val" if list(store.episode_ids("val")) else "train"
+    g = torch.Generator().manual_seed(cfg.seed + 12345)
+    return [store.sample(batch_size, split=split, generator=g) for _ in range(n_batches)]
+
+
+@torch.no_grad()
+def action_errors(
+    policy: PlanConditionedDiffusionPolicy,
+    batches: list[TensorDictBase],
+    steps: int | None = None,
+    seed: int = 0,
+) -> dict[str, float]:
+    """Masked MSE (env units and normalised) of DDIM-sampled chunks vs the data's, and time per chunk."""
+    policy.eval()
+    device = next(policy.parameters()).device
+    g = torch.Generator().manual_seed(seed)
+    se = se_norm = count = 0.0
+    t0 = time.perf_counter()
+    n_chunks = 0
+    for batch in batches:
+        batch = batch.to(device)
+        pred = policy.sample(batch, steps=steps, generator=g)
+        true = batch.get(ACTION).float()
+        mask = batch.get(ACTION_MASK, torch.ones(true.shape[:2], dtype=torch.bool, device=device)).float()
+        se += float((((pred - true) ** 2).mean(-1) * mask).sum())
+        nt, np_ = policy.normalizer.normalize(true), policy.normalizer.normalize(pred)
+        se_norm += float((((np_ - nt) ** 2).mean(-1) * mask).sum())
+        count += float(mask.sum())
+        n_chunks += true.shape[0]
+    seconds = time.perf_counter() - t0
+    count = max(count, 1.0)
+    return {
+        "action_mse": se / count,
+        "action_mse_normalized": se_norm / count,
+        "seconds_per_chunk": seconds / max(n_chunks, 1),
+    }
+
+
+def constant_baseline(policy: PlanConditionedDiffusionPolicy, batches: list[TensorDictBase]) -> float:
+    """MSE of predicting the held-out chunks' own mean action (a floor any useful policy must beat)."""
+    acts, masks = [], []
+    for b in batches:
+        a = b.get(ACTION).float()
+        acts.append(a)
+        masks.append(b.get(ACTION_MASK, torch.ones(a.shape[:2], dtype=torch.bool)).float())
+    a, m = torch.cat(acts), torch.cat(masks)
+    mean = (a * m[..., None]).sum((0, 1)) / m.sum().clamp_min(1)
+    return float((((a - mean) ** 2).mean(-1) * m).sum() / m.sum().clamp_min(1))
+
+
+def _train_config(cfg: FlipConfig):
+    tc = cfg.policy.train
+    if tc.device == "cpu" and cfg.device != "cpu":
+        tc = dataclasses.replace(tc, device=cfg.device)
+    return tc
+
+
+def train(cfg: FlipConfig, store: Any, run_dir: str, progress: bool = True) -> dict[str, Any]:
+    """Train the policy on ``store`` (a path or an opened ClipStore); checkpoints in ``run_dir/ckpt``.
+
+    Returns the :class:`Trainer` summary plus ``action_low``/``action_high`` and the validation metrics
+    (action MSE of the EMA policy with ``inference_steps`` DDIM steps on held-out chunks).
+    """
+    torch.manual_seed(cfg.seed)
+    store = open_store(cfg, store)
+    tc = _train_config(cfg)
+    probe = store.sample(1, split="train", generator=torch.Generator().manual_seed(cfg.seed))
+    dims = PolicyDims.from_sample(probe, cfg.policy.flow_key)
+    policy = PlanConditionedDiffusionPolicy(cfg.policy, dims)
+    low, high = action_stats(store, "train")
+    policy.normalizer.set_stats(low, high)
+    loss = PolicyDiffusionLoss(policy)
+    generators: dict[int, torch.Generator] = {}
+
+    def sample_batch(batch_size: int, rank: int = 0) -> TensorDictBase:
+        if rank not in generators:
+            generators[rank] = torch.Generator().manual_seed(cfg.seed * 1000 + rank + 1)
+        return store.sample(batch_size, split="train", generator=generators[rank])
+
+    val = _val_batches(cfg, store, cfg.policy.eval_batches, tc.batch_size)
+
+    def validate(ema_policy) -> dict[str, float]:
+        out = action_errors(ema_policy, val, steps=None, seed=cfg.seed)
+        out["baseline_mean_action_mse"] = constant_baseline(ema_policy, val)
+        return out
+
+    trainer = Trainer(
+        "policy",
+        policy,
+        loss,
+        sample_batch,
+        tc,
+        run_dir,
+        config=architecture(policy),
+        validate=validate,
+        progress=progress,
+    )
+    summary = trainer.train()
+    summary["action_low"] = low.tolist()
+    summary["action_high"] = high.tolist()
+    summary["ckpt"] = str(Path(run_dir) / "ckpt")
+    return summary
+
+
+def _ckpt_path(ckpt_dir: str | Path) -> Path:
+    path = Path(ckpt_dir)
+    if not path.exists():
+        raise CheckpointError(f"{path}: no such policy checkpoint directory")
+    if (path / "ckpt" / "latest").exists():
+        path = path / "ckpt"
+    return path
+
+
+def load_policy(
+    ckpt_dir: str | Path, device: str | torch.device = "cpu", cfg: PolicyConfig | None = None
+) -> PlanConditionedDiffusionPolicy:
+    """The EMA policy of a checkpoint (a run dir, its ``ckpt/`` or one ``step_*`` dir), in eval mode.
+
+    ``cfg`` supplies the runtime fields (DDIM ``inference_steps``, ...); the network fields always come
+    from the checkpoint. The action normaliser statistics are restored from the weights.
+    """
+    path = _ckpt_path(ckpt_dir)
+    meta = read_meta(path)
+    desc = meta.get("config", {})
+    if "policy" not in desc or "dims" not in desc:
+        raise CheckpointError(f"{path}: not a policy checkpoint (config has {sorted(desc)})")
+    fields = dict(desc["policy"])
+    if cfg is not None:
+        fields.update({k: getattr(cfg, k) for k in RUNTIME_FIELDS if k != "train"})
+    try:
+        pcfg = config_from_dict(PolicyConfig, fields)
+        dims = PolicyDims(**desc["dims"])
+    except (TypeError, InputError) as e:
+        raise CheckpointError(f"{path}: policy config does not fit this version of flip_rl ({e})") from e
+    policy = PlanConditionedDiffusionPolicy(pcfg, dims)
+    load_checkpoint(path, {"ema": policy}, map_location="cpu")
+    return policy.to(device).eval()
+
+
+def evaluate(cfg: FlipConfig, store: Any, ckpt: str | Path, out_dir: str | None = None) -> dict[str, Any]:
+    """Offline evaluation: masked action MSE on held-out chunks for each DDIM step count of
+    ``eval_steps_sweep`` (and ``inference_steps``), against the mean-action baseline.
+
+    Writes ``out_dir/policy_eval.json`` when ``out_dir`` is given.
+    """
+    if store is None:
+        raise InputError("policy evaluation needs --store (held-out chunks come from it)")
+    store = open_store(cfg, store)
+    policy = load_policy(ckpt, device=cfg.device, cfg=cfg.policy)
+    batches = _val_batches(cfg, store, cfg.policy.eval_batches, cfg.policy.train.batch_size)
+    sweep = sorted({*cfg.policy.eval_steps_sweep, cfg.policy.inference_steps})
+    sweep = [s for s in sweep if 1 <= s <= policy.cfg.train_timesteps]
+    by_steps = {
+        str(s): action_errors(policy, batches, steps=s, seed=cfg.seed)
+        for s in tqdm(sweep, desc="policy eval (DDIM steps)")
+    }
+    result = {
+        "variant": policy.cfg.variant,
+        "inference_steps": cfg.policy.inference_steps,
+        **by_steps[str(cfg.policy.inference_steps)],
+        "baseline_mean_action_mse": constant_baseline(policy, batches),
+        "by_steps": by_steps,
+        "chunks": sum(b.shape[0] for b in batches),
+        "ckpt": str(ckpt),
+    }
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        write_text_atomic(Path(out_dir) / "policy_eval.json", json.dumps(result, indent=2))
+    return result

@@ -1,0 +1,174 @@
+import pytest
+import torch
+
+from flip_rl.config import PolicyConfig
+from flip_rl.data.schema import FLOW_POINTS, FUTURE_PIXELS, HISTORY_PIXELS, make_synthetic_sample
+from flip_rl.errors import InputError
+from flip_rl.modules.policy import (
+    VARIANTS,
+    ActionNormalizer,
+    PlanConditionedDiffusionPolicy,
+    PolicyDims,
+    build_policy,
+    random_shift,
+)
+from flip_rl.objectives.policy import PolicyDiffusionLoss
+
+torch.set_num_threads(1)
+
+
+def _sample(b=3, **kw):
+    kw = {"history": 2, "horizon": 4, "future": 5, "views": 2, "image_size": 32, "grid": 4, **kw}
+    return make_synthetic_sample(b, action_horizon=16, **kw)
+
+
+def _policy(variant="fv", td=None, **kw):
+    td = _sample() if td is None else td
+    cfg = PolicyConfig(variant=variant, hidden=32, depth=2, heads=2, inference_steps=3, **kw)
+    return PlanConditionedDiffusionPolicy(cfg, PolicyDims.from_sample(td)), td
+
+
+def _randomize(module):
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        for p in module.parameters():
+            p.copy_(torch.randn(p.shape, generator=g) * 0.2)
+
+
+@pytest.mark.parametrize("variant", VARIANTS)
+def test_action_chunk_shape_and_range(variant):
+    policy, td = _policy(variant)
+    policy.normalizer.set_stats(-2 * torch.ones(7), 3 * torch.ones(7))
+    out = policy(td.clone())
+    action = out["action"]
+    assert action.shape == (3, 16, 7)
+    assert torch.isfinite(action).all()
+    assert action.min() >= -2 and action.max() <= 3  # un-normalised into the training range
+
+
+@pytest.mark.parametrize(
+    ("variant", "flow", "video"),
+    [("dp", False, False), ("f", True, False), ("v", False, True), ("fv", True, True)],
+)
+def test_in_keys_follow_the_variant_and_planner_keys(variant, flow, video):
+    policy, _ = _policy(variant)
+    assert (FLOW_POINTS in policy.in_keys) == flow
+    assert (FUTURE_PIXELS in policy.in_keys) == video
+    acting = policy.for_planner()
+    assert (("plan", "flow") in acting.in_keys) == flow
+    assert (("plan", "video") in acting.in_keys) == video
+    assert acting.network is policy.network and acting.normalizer is policy.normalizer
+
+
+def test_planner_view_reads_the_plan_keys_with_shared_weights():
+    policy, td = _policy("fv")
+    _randomize(policy)
+    planner_td = td.exclude(FLOW_POINTS, FUTURE_PIXELS)
+    planner_td["plan", "flow"] = td[FLOW_POINTS]
+    planner_td["plan", "video"] = td[FUTURE_PIXELS][:, :4]  # the planner writes exactly L frames
+    a = policy.sample(td, generator=torch.Generator().manual_seed(1))
+    b = policy.for_planner().sample(planner_td, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a, b)
+
+
+@pytest.mark.parametrize(("variant", "key"), [("f", FLOW_POINTS), ("v", FUTURE_PIXELS), ("dp", FLOW_POINTS)])
+def test_output_depends_on_the_plan_only_when_conditioned(variant, key):
+    policy, td = _policy(variant)
+    _randomize(policy)
+    other = td.clone()
+    other[key] = other[key].flip(0)  # another sample's plan
+    a = policy.sample(td, generator=torch.Generator().manual_seed(1))
+    b = policy.sample(other, generator=torch.Generator().manual_seed(1))
+    assert torch.allclose(a, b) == (variant == "dp")
+
+
+def test_gradients_reach_every_condition_encoder():
+    policy, td = _policy("fv", random_shift=2)
+    loss = PolicyDiffusionLoss(policy)
+    opt = torch.optim.Adam(policy.parameters(), lr=1e-2)
+    for _ in range(3):  # AdaLN-Zero / zero-gated cross-attention start as identity: take a few steps first
+        opt.zero_grad()
+        loss(td)["loss_diffusion"].backward()
+        opt.step()
+    net = policy.network
+    for name, param in [
+        ("image stem", net.image.stem.proj.weight),
+        ("flow", net.flow[0].weight),
+        ("language", net.language.weight),
+        ("proprio", net.proprio.weight),
+        ("context", net.context.blocks[0].attn.to_q.weight),
+        ("cross-attention", net.blocks[0].cross.to_kv.weight),
+    ]:
+        assert param.grad is not None and param.grad.abs().sum() > 0, name
+
+
+def test_normalizer_round_trip_and_range():
+    g = torch.Generator().manual_seed(0)
+    low = torch.randn(7, generator=g)
+    high = low + torch.rand(7, generator=g) * 3 + 0.1
+    high[5] = low[5]  # a constant dimension
+    norm = ActionNormalizer(7)
+    norm.set_stats(low, high)
+    a = low + torch.rand(4, 16, 7, generator=g) * (high - low)
+    x = norm.normalize(a)
+    assert x.min() >= -1 and x.max() <= 1
+    assert torch.all(x[..., 5] == 0)
+    torch.testing.assert_close(norm.unnormalize(x), a)
+    torch.testing.assert_close(norm.normalize(low), -torch.ones(7) * (high > low))
+    torch.testing.assert_close(norm.normalize(high)[high > low], torch.ones(6))
+
+
+def test_normalizer_rejects_bad_stats():
+    norm = ActionNormalizer(7)
+    with pytest.raises(InputError, match="low <= high"):
+        norm.set_stats(torch.ones(7), torch.zeros(7))
+    with pytest.raises(InputError, match="shape"):
+        norm.set_stats(torch.zeros(6), torch.ones(6))
+
+
+def test_normalizer_stats_are_in_the_state_dict():
+    policy, _ = _policy("dp")
+    policy.normalizer.set_stats(torch.zeros(7), torch.arange(1, 8).float())
+    rebuilt = build_policy(policy.describe())
+    rebuilt.load_state_dict(policy.state_dict())
+    torch.testing.assert_close(rebuilt.normalizer.high, torch.arange(1, 8).float())
+
+
+def test_bad_inputs_name_the_key():
+    policy, td = _policy("f")
+    bad = td.clone()
+    bad[HISTORY_PIXELS] = bad[HISTORY_PIXELS][:, :, :1]
+    with pytest.raises(InputError, match="history"):
+        policy(bad)
+    with pytest.raises(InputError, match="flow plan"):
+        policy(td.exclude(FLOW_POINTS))
+    with pytest.raises(InputError, match="variant"):
+        _policy("xyz")
+    with pytest.raises(InputError, match="DDIM steps"):
+        policy.sample(td, steps=0)
+
+
+def test_video_plan_shorter_than_horizon_is_rejected():
+    policy, td = _policy("v")
+    td[FUTURE_PIXELS] = td[FUTURE_PIXELS][:, :2]
+    with pytest.raises(InputError, match="video plan"):
+        policy(td)
+
+
+def test_video_frames_keep_the_last():
+    policy, _ = _policy("v", video_stride=3)
+    assert policy.network.video_frames(8) == [2, 5, 7]
+    assert policy.network.video_frames(4) == [2, 3]
+
+
+def test_random_shift_is_a_crop_of_the_padded_image():
+    img = torch.arange(2 * 1 * 1 * 6 * 6, dtype=torch.float32).view(2, 1, 1, 6, 6)
+    assert torch.equal(random_shift(img, 0), img)
+    out = random_shift(img, 2, generator=torch.Generator().manual_seed(0))
+    assert out.shape == img.shape
+    padded = torch.nn.functional.pad(img.view(2, 1, 6, 6), (2, 2, 2, 2), mode="replicate")
+    for b in range(2):
+        found = any(
+            torch.equal(padded[b, :, i : i + 6, j : j + 6], out[b, 0]) for i in range(5) for j in range(5)
+        )
+        assert found
