@@ -26,6 +26,8 @@ from collections import defaultdict
 from collections.abc import Iterator, Sequence
 
 import torch
+from diffusers import DDPMScheduler
+from diffusers.utils.torch_utils import randn_tensor
 from tensordict import TensorDict
 from torch import nn
 
@@ -37,6 +39,7 @@ PRED_FUTURE_PIXELS = ("pred_future", "pixels")
 GeneratorArg = torch.Generator | Sequence[torch.Generator] | None
 
 _AMP_DTYPES = {"none": None, "bf16": torch.bfloat16, "fp16": torch.float16}
+SAMPLERS = ("ddim", "dpmsolver", "ddpm")  # ddpm: ancestral sampling (the official FLIP planner's)
 
 
 def generators_from_seeds(seeds: torch.Tensor, device: torch.device | str = "cpu") -> list[torch.Generator]:
@@ -59,7 +62,9 @@ class FlipWorldModel(nn.Module):
             (or writing to ``("pred_future", "pixels")``) R×L×V×3×H×W uint8; optionally
             ``encode_history(td)`` whose result ``generate`` accepts as ``history_encoding=``.
         value: ``score(frames R×T×V×3×H×W uint8, language R×E) -> R``.
-        num_inference_steps: DDIM steps of the dynamics module.
+        num_inference_steps: sampling steps of the dynamics module.
+        sampler: ``"ddim"`` (deterministic given the initial noise), ``"dpmsolver"``, or ``"ddpm"``
+            (ancestral: fresh noise every step, what the official FLIP planner does, over 500 steps).
         amp_dtype: ``"none"``, ``"bf16"`` or ``"fp16"``: autocast around the module calls.
         compile: ``torch.compile`` the modules' inner networks (their ``net``/``model``/``denoiser``
             attributes where they exist, else the modules' ``forward``).
@@ -72,12 +77,15 @@ class FlipWorldModel(nn.Module):
         value: nn.Module,
         *,
         num_inference_steps: int = 10,
+        sampler: str = "ddim",
         amp_dtype: str = "none",
         compile: bool = False,
     ) -> None:
         super().__init__()
         if amp_dtype not in _AMP_DTYPES:
             raise InputError(f"amp_dtype={amp_dtype!r}; expected one of {sorted(_AMP_DTYPES)}")
+        if sampler not in SAMPLERS:
+            raise InputError(f"sampler={sampler!r}; expected one of {SAMPLERS}")
         if num_inference_steps < 1:
             raise InputError(f"num_inference_steps={num_inference_steps}; expected >= 1")
         for name, mod, method in (
@@ -91,9 +99,17 @@ class FlipWorldModel(nn.Module):
         self.dynamics = dynamics
         self.value = value
         self.num_inference_steps = num_inference_steps
+        self.sampler = sampler
         self.amp_dtype = _AMP_DTYPES[amp_dtype]
         self._encodes_history = callable(getattr(dynamics, "encode_history", None)) and (
             "history_encoding" in inspect.signature(dynamics.generate).parameters
+        )
+        # per-row latent noise for the CVAE (its own generate() takes one generator)
+        self._cvae_hooks = all(callable(getattr(action, m, None)) for m in ("encode_context", "decode")) and (
+            hasattr(getattr(action, "cfg", None), "latent_dim")
+        )
+        self._language_latents = callable(getattr(value, "encode_language", None)) and (
+            "language_latent" in inspect.signature(value.score).parameters
         )
         self.timings: dict[str, float] = defaultdict(float)  # seconds spent in each module
         self.calls: dict[str, int] = defaultdict(int)
@@ -151,7 +167,21 @@ class FlipWorldModel(nn.Module):
             batch_size=[rows],
         )
         with self._timed("action"):
-            flows = self.action.generate(td, num_samples, generator=generator)
+            if self._cvae_hooks:
+                # encode history/language/query once per row, decode the N latents of each row in one call
+                ctx = self.action.encode_context(td).repeat(num_samples)
+                z = randn_tensor(
+                    (rows * num_samples, self.action.cfg.latent_dim),
+                    generator=_as_list(generator),
+                    device=self.device,
+                )
+                points = self.action.decode(ctx, z).points
+                flows = points.view(rows, num_samples, *points.shape[1:])
+            else:
+                try:  # per-row generators (diffusers' convention) where the module honours them
+                    flows = self.action.generate(td, num_samples, generator=_as_list(generator))
+                except TypeError:  # torch.randn(generator=list): the module takes one generator only
+                    flows = self.action.generate(td, num_samples, generator=_single(generator))
         return flows.float()
 
     def imagine(
@@ -194,9 +224,16 @@ class FlipWorldModel(nn.Module):
                     },
                     batch_size=[out_rows],
                 )
-                out = self.dynamics.generate(
-                    td, self.num_inference_steps, generator=generator, history_encoding=encoding
-                )
+                if self.sampler == "ddpm":
+                    out = self._sample_ddpm(td, encoding, generator)
+                else:
+                    out = self.dynamics.generate(
+                        td,
+                        self.num_inference_steps,
+                        generator=_as_list(generator),
+                        history_encoding=encoding,
+                        **self._sampler_kwargs(),
+                    )
             else:
                 td = TensorDict(
                     {
@@ -207,18 +244,94 @@ class FlipWorldModel(nn.Module):
                     },
                     batch_size=[out_rows],
                 )
-                out = self.dynamics.generate(td, self.num_inference_steps, generator=generator)
+                out = self.dynamics.generate(
+                    td, self.num_inference_steps, generator=_as_list(generator), **self._sampler_kwargs()
+                )
         if isinstance(out, TensorDict):
             out = out.get(PRED_FUTURE_PIXELS)
         elif out is None:
             out = td.get(PRED_FUTURE_PIXELS)
         return _to_uint8(out)
 
-    def score(self, clip: torch.Tensor, language: torch.Tensor) -> torch.Tensor:
-        """Value of each clip R×T×V×3×H×W uint8 under its language R×E → R float32."""
+    def score(
+        self, clip: torch.Tensor, language: torch.Tensor, language_index: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Value of each clip R'×T×V×3×H×W uint8 under its language → R' float32.
+
+        ``language`` is R'×E, or R×E with ``language_index`` (R') mapping clips to rows: the language is
+        then embedded once per row (when the value module offers ``encode_language``).
+        """
         with self._timed("value"):
-            v = self.value.score(clip, language)
+            if self._language_latents:
+                latent = self.value.encode_language(language)
+                if language_index is not None:
+                    latent = latent[language_index]
+                v = self.value.score(clip, language_latent=latent)
+            else:
+                lang = language if language_index is None else language[language_index]
+                v = self.value.score(clip, lang)
         return v.float().reshape(clip.shape[0])
+
+    # -- samplers ---------------------------------------------------------------------------------------
+    def _sampler_kwargs(self) -> dict:
+        if "sampler" in inspect.signature(self.dynamics.generate).parameters:
+            return {"sampler": self.sampler}
+        if self.sampler != "ddim":
+            raise InputError(f"the dynamics module {type(self.dynamics).__name__} has no sampler option")
+        return {}
+
+    def _sample_ddpm(
+        self, td: TensorDict, history_latents: torch.Tensor, generator: GeneratorArg
+    ) -> TensorDict:
+        """Ancestral DDPM sampling with the dynamics module's denoiser (fresh per-row noise every step)."""
+        from flip_rl.modules.dynamics import fold_views, unfold_views
+
+        gen = getattr(self.dynamics, "generator", None)
+        if gen is None or not callable(getattr(gen, "_denoise", None)):
+            raise InputError(
+                f"sampler='ddpm' needs FlowConditionedVideoDiT; got {type(self.dynamics).__name__}"
+            )
+        cfg = gen.cfg
+        sched = DDPMScheduler(
+            num_train_timesteps=cfg.num_train_timesteps,
+            beta_schedule=cfg.beta_schedule,
+            prediction_type=cfg.prediction_type,
+            timestep_spacing=cfg.timestep_spacing,
+            clip_sample=False,
+        )
+        sched.set_timesteps(self.num_inference_steps, device=self.device)
+        b, views, c = td.batch_size[0], gen.views, gen.latent_shape[0]
+        points, visible = (None, None)
+        if gen.denoiser.flow is not None:
+            points, visible = gen.check_flow(td.get(FLOW_POINTS), td.get(FLOW_VISIBLE), b)
+            points, visible = fold_views(points, False), fold_views(visible, False)
+        hist = fold_views(history_latents)
+        lang = td.get(LANGUAGE_EMBEDDING).float().repeat_interleave(views, dim=0)
+        view = gen.view_index(b, self.device)
+        gens = _as_list(generator)
+        per_view = None if not isinstance(gens, list) else [g for g in gens for _ in range(views)]
+        x = randn_tensor((b, views, gen.horizon, *gen.latent_shape), generator=gens, device=self.device)
+        x = x.reshape(b * views, gen.horizon, *gen.latent_shape)
+        for t in sched.timesteps:
+            out = gen._denoise(x, t, hist, lang, view, points, visible, cfg.guidance_scale)
+            x = sched.step(out[:, :, :c], t, x, generator=per_view).prev_sample
+        latents = unfold_views(x, views)
+        td.set(PRED_FUTURE_PIXELS, gen.autoencoder.decode_frames(latents))
+        return td
+
+
+def _as_list(generator: GeneratorArg):
+    """A generator list as a list (diffusers' convention), anything else unchanged."""
+    if isinstance(generator, Sequence) and not isinstance(generator, torch.Generator):
+        return list(generator)
+    return generator
+
+
+def _single(generator: GeneratorArg) -> torch.Generator | None:
+    """For modules that take one generator: the first of a list (rows then share one noise stream)."""
+    if isinstance(generator, Sequence) and not isinstance(generator, torch.Generator):
+        return generator[0] if len(generator) else None
+    return generator
 
 
 def _to_uint8(frames: torch.Tensor) -> torch.Tensor:

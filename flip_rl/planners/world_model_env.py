@@ -168,7 +168,7 @@ class FlipWorldModelEnv(ModelBasedEnvBase):
         wm: FlipWorldModel = self.world_model
         clip = wm.imagine(history, flows.reshape(rows * cands, *expected), language, generator, index)
         if score:
-            reward = wm.score(clip, language[index])
+            reward = wm.score(clip, language, index)
         else:
             reward = torch.full((rows * cands,), float("nan"), device=clip.device)
         new_history = torch.cat([history[index], clip], dim=1)[:, -self.history :]

@@ -1,0 +1,120 @@
+"""Factories: the world model from trained checkpoints (or small random real modules), and its env.
+
+shapes = WorldShapes.from_store_meta(store.meta, history=cfg.data.history)
+wm = load_world_model("runs/tiny", cfg.planner)          # <dir>/action, <dir>/dynamics, <dir>/value
+env = make_world_model_env(wm, shapes)
+planner = BeamSearchPlanner(env, cfg.planner)
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from flip_rl.config import FlipConfig, PlannerConfig
+from flip_rl.errors import InputError
+from flip_rl.planners.world_model import FlipWorldModel
+from flip_rl.planners.world_model_env import FlipWorldModelEnv
+
+MODULE_NAMES = ("action", "dynamics", "value")
+
+
+@dataclass(frozen=True)
+class WorldShapes:
+    """Data shapes of a world model: h, V, H (= W), L, K (points per view), E."""
+
+    history: int
+    views: int
+    image_size: int
+    horizon: int
+    num_points: int
+    embedding_dim: int
+
+    @classmethod
+    def from_store_meta(cls, meta: dict[str, Any], history: int) -> WorldShapes:
+        """From a clip store's ``meta`` (image_size, views, grid, horizon, embedding_dim)."""
+        try:
+            views = meta["views"]
+            return cls(
+                history=int(history),
+                views=len(views) if isinstance(views, list | tuple) else int(views),
+                image_size=int(meta["image_size"]),
+                horizon=int(meta["horizon"]),
+                num_points=int(meta["grid"]) ** 2,
+                embedding_dim=int(meta["embedding_dim"]),
+            )
+        except KeyError as e:
+            raise InputError(
+                f"store meta lacks {e.args[0]!r}; expected image_size, views, grid, horizon, embedding_dim"
+            ) from None
+
+
+def _module_dir(ckpt_dir: Path, name: str) -> Path:
+    path = ckpt_dir / name
+    if not path.exists():
+        raise InputError(
+            f"--ckpt-dir {ckpt_dir}: no {name}/ checkpoint folder (expected {ckpt_dir}/{{action,dynamics,value}}, "
+            f"as `flip-rl train {name}` writes)"
+        )
+    return path
+
+
+def load_world_model(
+    ckpt_dir: str | Path, cfg: PlannerConfig | None = None, device: str | torch.device = "cpu"
+) -> FlipWorldModel:
+    """The EMA modules of ``ckpt_dir/{action,dynamics,value}`` bundled for planning."""
+    from flip_rl.trainers.action import load_action_module
+    from flip_rl.trainers.value import load_value_module
+
+    try:
+        from flip_rl.trainers.dynamics import load_dynamics_module
+    except ImportError as e:  # pragma: no cover - depends on the dynamics trainer being present
+        raise InputError(f"cannot load the dynamics module: {e}") from e
+    ckpt_dir = Path(ckpt_dir)
+    cfg = cfg if cfg is not None else PlannerConfig()
+    action = load_action_module(_module_dir(ckpt_dir, "action"), device)
+    dynamics = load_dynamics_module(_module_dir(ckpt_dir, "dynamics"), device)
+    value = load_value_module(_module_dir(ckpt_dir, "value"), device)
+    return bundle(action, dynamics, value, cfg)
+
+
+def bundle(action, dynamics, value, cfg: PlannerConfig) -> FlipWorldModel:
+    """Bundle three modules with the planner's sampling / speed settings."""
+    return FlipWorldModel(
+        action.eval(),
+        dynamics.eval(),
+        value.eval(),
+        num_inference_steps=cfg.num_inference_steps,
+        sampler=cfg.sampler,
+        amp_dtype=cfg.amp_dtype,
+        compile=cfg.compile,
+    )
+
+
+def random_world_model(shapes: WorldShapes, cfg: FlipConfig | None = None, seed: int = 0) -> FlipWorldModel:
+    """Real action / dynamics / value modules of the config's sizes, randomly initialised (benchmarks, tests)."""
+    from flip_rl.modules.action import ActionShapes, make_action_module
+    from flip_rl.modules.autoencoder import LatentAutoencoder
+    from flip_rl.modules.dynamics import build_dynamics_module
+    from flip_rl.trainers.value import build_value_module
+
+    cfg = cfg if cfg is not None else FlipConfig()
+    torch.manual_seed(seed)
+    action = make_action_module(
+        cfg.action, ActionShapes(shapes.history, shapes.horizon, shapes.views, shapes.embedding_dim)
+    )
+    autoencoder = LatentAutoencoder(cfg.autoencoder, shapes.image_size)
+    dynamics = build_dynamics_module(cfg.dynamics, autoencoder, dataclasses.asdict(shapes))
+    value = build_value_module(cfg.value, shapes.image_size, shapes.embedding_dim)
+    return bundle(action, dynamics, value, cfg.planner)
+
+
+def make_world_model_env(
+    world_model: FlipWorldModel, shapes: WorldShapes, seed: int = 0
+) -> FlipWorldModelEnv:
+    """The TorchRL env of a world model for data of ``shapes``."""
+    return FlipWorldModelEnv(world_model, **dataclasses.asdict(shapes), device=world_model.device, seed=seed)
