@@ -240,7 +240,8 @@ class PolicyConfig:
     video_key: list[str] = field(default_factory=lambda: ["future", "pixels"])  # ("plan","video") when acting
     eval_batches: int = 4  # held-out batches of the offline action-MSE evaluation
     eval_steps_sweep: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16])  # DDIM steps compared
-    train: TrainConfig = _train(steps=400, batch_size=16, lr=3e-4)
+    # EMA 0.99: with 0.999 a 400-step run's average would still weigh its random init by 0.999^400 ≈ 0.67
+    train: TrainConfig = _train(steps=400, batch_size=16, lr=3e-4, ema_decay=0.99)
 
 
 @dataclass
