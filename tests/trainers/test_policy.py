@@ -123,3 +123,16 @@ def test_training_learns_the_chunks(tmp_path):
     summary = train(_cfg(steps=200, **{"policy.train.ema_decay": 0.8}), store, str(tmp_path), progress=False)
     val = summary["val"]
     assert val["action_mse"] < 0.3 * val["baseline_mean_action_mse"]
+
+
+def test_train_from_a_clip_store_on_disk(tmp_path):
+    from flip_rl.data.store import write_synthetic_store
+
+    write_synthetic_store(tmp_path / "store", views=2, horizon=4, length=20)
+    cfg = _cfg(steps=20, **{"annotate.horizon": 4})
+    summary = train(cfg, str(tmp_path / "store"), str(tmp_path / "run"), progress=False)
+    assert summary["steps"] == 20
+    low, high = torch.tensor(summary["action_low"]), torch.tensor(summary["action_high"])
+    assert (high[:2] > low[:2]).all() and (high[2:] == low[2:]).all()  # synthetic actions move in u, v only
+    result = evaluate(cfg, str(tmp_path / "store"), str(tmp_path / "run"))
+    assert result["variant"] == "fv" and result["chunks"] == 8
