@@ -12,7 +12,6 @@ that row alone, so batched and per-row calls agree bit for bit:
 
 from __future__ import annotations
 
-import pytest
 import torch
 from diffusers.utils.torch_utils import randn_tensor
 from tensordict import TensorDict
@@ -95,14 +94,3 @@ def make_start(batch: int = 1, seed: int = 0) -> TensorDict:
     return TensorDict(
         {HISTORY_PIXELS: history, ("query", "points"): query, LANGUAGE_EMBEDDING: lang}, batch_size=[batch]
     )
-
-
-@pytest.fixture
-def env() -> FlipWorldModelEnv:
-    torch.manual_seed(0)
-    return make_env()
-
-
-@pytest.fixture
-def start() -> TensorDict:
-    return make_start()

@@ -1,6 +1,5 @@
 import pytest
 import torch
-from conftest import SHAPES, make_env, make_start
 
 from flip_rl.data.schema import HISTORY_PIXELS, LANGUAGE_EMBEDDING
 from flip_rl.errors import InputError
@@ -19,6 +18,8 @@ from flip_rl.planners.rollout import autoregressive_rollout
 from flip_rl.planners.seeds import ACTION_STREAM, DYNAMICS_STREAM
 from flip_rl.planners.world_model import generators_from_seeds
 from flip_rl.planners.world_model_env import CLIP_PIXELS, QUERY_POINTS
+
+from .standins import SHAPES, make_env, make_start
 
 PLAN_KEYS = (PLAN_FLOW, PLAN_FLOWS, PLAN_VIDEO, PLAN_VIDEOS, PLAN_VALUES, PLAN_RETURN)
 

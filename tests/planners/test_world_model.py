@@ -1,11 +1,12 @@
 import pytest
 import torch
-from conftest import SHAPES, StandInAction, StandInDynamics, StandInValue, make_start, make_world_model
 
 from flip_rl.data.schema import HISTORY_PIXELS, LANGUAGE_EMBEDDING
 from flip_rl.errors import InputError
 from flip_rl.planners.world_model import FlipWorldModel, generators_from_seeds, visible_from_flow
 from flip_rl.planners.world_model_env import QUERY_POINTS
+
+from .standins import SHAPES, StandInAction, StandInDynamics, StandInValue, make_start, make_world_model
 
 
 def _inputs(batch=3):

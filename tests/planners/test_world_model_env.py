@@ -1,12 +1,13 @@
 import pytest
 import torch
-from conftest import SHAPES, make_env, make_start
 from torchrl.envs.utils import check_env_specs
 
 from flip_rl.data.schema import HISTORY_PIXELS, LANGUAGE_EMBEDDING
 from flip_rl.errors import InputError
 from flip_rl.planners.rollout import FlowSamplingPolicy, autoregressive_rollout
 from flip_rl.planners.world_model_env import CLIP_PIXELS, QUERY_POINTS, SEED
+
+from .standins import SHAPES, make_env, make_start
 
 
 def test_check_env_specs_passes(env):
