@@ -1,0 +1,84 @@
+"""Top-down grasps from collision-geom boxes: where the end-effector goes and how it is turned.
+
+A box is grasped at its geometric centre, closing across its narrow horizontal side; the fingertips
+(~1.2 cm below ``robot0_eef_pos``) stay above the support surface. A mug is grasped by its wall on the
+side away from its handle (its body is wider than the open gripper).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from flip_rl.envs.experts.controller import nearest_symmetric_yaw
+from flip_rl.envs.experts.geometry import body_subtree, collision_geoms
+from flip_rl.envs.experts.params import GRIPPER
+from flip_rl.envs.experts.scene import Scene
+
+TIP_CLEARANCE = 0.004  # fingertips this far above the object's bottom (m)
+
+
+@dataclass
+class Grasp:
+    """End-effector grasp pose: ``pos`` (3,) m and gripper ``yaw`` (rad); ``width`` object width (m)."""
+
+    pos: np.ndarray
+    yaw: float
+    width: float
+
+
+def closing_yaw(axis_yaw: float) -> float:
+    """Gripper yaw whose fingers close along the horizontal direction ``axis_yaw`` (rad)."""
+    return nearest_symmetric_yaw(axis_yaw + np.pi / 2)
+
+
+def box_grasp(scene: Scene, name: str, depth: float | None = None) -> Grasp:
+    """Grasp object ``name`` at its box centre across the narrow side.
+
+    ``depth``: if given, the fingertips go this far below the box top instead of to the centre.
+    """
+    box = scene.box(name)
+    (narrow_yaw, narrow_half), _ = box.horizontal_axes()
+    z = box.center[2] if depth is None else box.top - depth + GRIPPER.fingertip_below_eef
+    z = max(z, box.bottom + GRIPPER.fingertip_below_eef + TIP_CLEARANCE)
+    return Grasp(
+        pos=np.array([box.center[0], box.center[1], z]), yaw=closing_yaw(narrow_yaw), width=2 * narrow_half
+    )
+
+
+def mug_body_and_handle(scene: Scene, name: str) -> tuple[np.ndarray, float, np.ndarray]:
+    """(cup axis xy (2,), cup radius m, unit handle direction xy (2,)) of a mug.
+
+    The box's wide horizontal axis is the handle axis. The cup wall is many small geoms and the
+    handle a few, so the median of the geom centres lies near the cup axis: the handle is on the
+    side of the box centre away from it. The cup axis is the box centre moved away from the handle
+    by (wide − narrow) half-extents (the cup is round).
+    """
+    box = scene.box(name)
+    (_, narrow_half), (wide_yaw, wide_half) = box.horizontal_axes()
+    axis = np.array([np.cos(wide_yaw), np.sin(wide_yaw)])
+    model, data = scene.sim.model._model, scene.sim.data._data
+    geoms = collision_geoms(model, body_subtree(model, scene.body_id(name)))
+    median = np.median(np.asarray(data.geom_xpos[geoms])[:, :2], axis=0)
+    side = np.sign(np.dot(box.center[:2] - median, axis)) or 1.0
+    handle_dir = axis * side
+    centre = box.center[:2] - handle_dir * (wide_half - narrow_half)
+    return centre, narrow_half, handle_dir
+
+
+def mug_rim_grasp(scene: Scene, name: str, depth: float = 0.03, prefer: np.ndarray | None = None) -> Grasp:
+    """Grasp a mug's wall, fingers straddling it, on the side perpendicular to the handle.
+
+    ``prefer``: a world xy direction; the rim side whose direction is closest to it is chosen
+    (default: the side facing the robot base, -x).
+    """
+    box = scene.box(name)
+    centre, radius, handle_dir = mug_body_and_handle(scene, name)
+    perp = np.array([-handle_dir[1], handle_dir[0]])
+    prefer = np.array([-1.0, 0.0]) if prefer is None else prefer
+    side = perp if np.dot(perp, prefer) >= 0 else -perp
+    wall = centre + side * (radius - 0.006)
+    z = box.top - depth + GRIPPER.fingertip_below_eef
+    yaw = closing_yaw(float(np.arctan2(side[1], side[0])))
+    return Grasp(pos=np.array([wall[0], wall[1], z]), yaw=yaw, width=0.01)

@@ -1,0 +1,78 @@
+"""Plans for the ten LIBERO-10 (LIBERO-LONG) tasks, composed from skills and read from the scene."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import partial
+
+import numpy as np
+
+from flip_rl.envs.experts.grasps import box_grasp, mug_rim_grasp
+from flip_rl.envs.experts.motion import Actions, Motion
+from flip_rl.envs.experts.pick_place import pick_and_place
+from flip_rl.envs.experts.placements import into_region, onto_object, onto_site
+from flip_rl.envs.experts.plan_expert import PlanExpert
+
+Skill = Callable[[Motion], Actions]
+
+
+class SkillSequenceExpert(PlanExpert):
+    """Runs ``skills`` one after the other."""
+
+    def __init__(self, task_name: str, skills: list[Skill]):
+        super().__init__(task_name)
+        self.skills = skills
+
+    def plan(self) -> Actions:
+        for skill in self.skills:
+            yield from skill(self.motion)
+
+
+def put_in(name: str, region: str, offset_xy=(0.0, 0.0), grasp=box_grasp, exclude=()) -> Skill:
+    off = np.asarray(offset_xy, dtype=np.float64)
+    return lambda m: pick_and_place(m, name, lambda s: into_region(s, region, off), grasp, exclude)
+
+
+def put_on(name: str, support: str, grasp=box_grasp, exclude=()) -> Skill:
+    return lambda m: pick_and_place(m, name, lambda s: onto_object(s, support), grasp, exclude)
+
+
+def put_on_site(name: str, site: str, offset_xy=(0.0, 0.0), grasp=box_grasp, exclude=()) -> Skill:
+    off = np.asarray(offset_xy, dtype=np.float64)
+    return lambda m: pick_and_place(m, name, lambda s: onto_site(s, site, off), grasp, exclude)
+
+
+BASKET = "basket_1_contain_region"
+# grasped near the top, cans hang low: released with the palm above the basket rim they drop little
+CAN_GRASP = partial(box_grasp, depth=0.025)
+
+
+def _task_skills() -> dict[int, list[Skill]]:
+    return {
+        0: [
+            put_in("alphabet_soup_1", BASKET, (-0.03, 0.0), CAN_GRASP),
+            put_in("tomato_sauce_1", BASKET, (0.03, 0.0), CAN_GRASP),
+        ],
+        1: [put_in("cream_cheese_1", BASKET, (-0.03, 0.0)), put_in("butter_1", BASKET, (0.03, 0.0))],
+        4: [
+            put_on("porcelain_mug_1", "plate_1", grasp=mug_rim_grasp),
+            put_on("white_yellow_mug_1", "plate_2", grasp=mug_rim_grasp),
+        ],
+        5: [put_in("black_book_1", "desk_caddy_1_back_contain_region", exclude=("desk_caddy_1",))],
+        6: [
+            put_on("porcelain_mug_1", "plate_1", grasp=mug_rim_grasp),
+            put_on_site("chocolate_pudding_1", "living_room_table_plate_right_region"),
+        ],
+        7: [
+            put_in("alphabet_soup_1", BASKET, (-0.03, 0.0), CAN_GRASP),
+            put_in("cream_cheese_1", BASKET, (0.03, 0.0)),
+        ],
+    }
+
+
+def libero_10_expert(task_id: int, task_name: str) -> PlanExpert:
+    """The expert for LIBERO-10 task ``task_id``."""
+    skills = _task_skills()
+    if task_id not in skills:
+        raise NotImplementedError(f"no scripted expert for libero_10 task {task_id} yet")
+    return SkillSequenceExpert(task_name, skills[task_id])

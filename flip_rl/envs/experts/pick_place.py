@@ -1,0 +1,103 @@
+"""Pick an object and place it: approach from above, grasp, lift (retry if it slipped), carry, lower,
+release, retreat. Grasp and placement are functions of the scene, evaluated when they are needed."""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+
+import numpy as np
+
+from flip_rl.envs.experts.controller import nearest_symmetric_yaw, rot_z
+from flip_rl.envs.experts.grasps import Grasp, box_grasp
+from flip_rl.envs.experts.motion import CLOSE, OPEN, Actions, Motion
+from flip_rl.envs.experts.placements import Placement
+from flip_rl.envs.experts.scene import Scene
+
+APPROACH_HEIGHT = 0.08  # hover this far above the grasp before descending (m)
+TRAVEL_CLEARANCE = 0.06  # held object's bottom this far above the obstacles it crosses (m)
+LIFT_CHECK = 0.025  # the object must have risen this much after lifting, else regrasp (m)
+RETREAT_HEIGHT = 0.10
+
+
+def travel_height(scene: Scene, exclude: tuple[str, ...] = ()) -> float:
+    """Top of the tallest object in the scene except ``exclude`` (m)."""
+    tops = [scene.box(n).top for n in scene.objects() if n not in exclude]
+    return max(tops) if tops else 0.0
+
+
+def pick(
+    motion: Motion,
+    name: str,
+    grasp_fn: Callable[[Scene, str], Grasp] = box_grasp,
+    retries: int = 2,
+    lift: float = 0.12,
+) -> Actions:
+    """Grasp ``name`` and lift it ``lift`` m; retries the grasp if the object did not come up."""
+    scene = motion.scene
+    for _attempt in range(retries + 1):
+        grasp = grasp_fn(scene, name)
+        above = grasp.pos + np.array([0.0, 0.0, APPROACH_HEIGHT])
+        motion.grip = OPEN
+        if scene.eef_pos()[2] < above[2] - 0.02:
+            yield from motion.lift_to(above[2])
+        yield from motion.move(above, yaw=grasp.yaw, tol=0.015, rot_tol=0.1, max_steps=150)
+        yield from motion.move(above, tol=0.005, rot_tol=0.05, max_steps=30, speed=0.5, stall=4)
+        yield from motion.move(grasp.pos, tol=0.006, rot_tol=0.08, max_steps=80, speed=0.6, stall=6)
+        z_before = scene.pos(name)[2]
+        yield from motion.close_gripper()
+        yield from motion.lift_to(grasp.pos[2] + lift, max_steps=60)
+        if scene.pos(name)[2] - z_before > LIFT_CHECK:
+            return
+        yield from motion.open_gripper()
+    return
+
+
+def place(
+    motion: Motion,
+    name: str,
+    placement_fn: Callable[[Scene], Placement],
+    exclude_from_travel: tuple[str, ...] = (),
+    release_wait: int = 0,
+) -> Actions:
+    """Carry the held ``name`` above its placement, lower it, release and retreat."""
+    scene = motion.scene
+    eef = scene.eef_pos()
+    yaw0 = motion.yaw
+    offset_local = rot_z(-yaw0) @ (scene.pos(name) - eef)  # object origin rel. eef, in the eef's yaw frame
+    bottom_below_origin = scene.pos(name)[2] - scene.box(name).bottom
+    target = placement_fn(scene)
+    yaw = yaw0
+    if target.align_yaw is not None:
+        (narrow_yaw, _), _ = scene.box(name).horizontal_axes()
+        yaw = nearest_symmetric_yaw(yaw0 + (target.align_yaw - narrow_yaw), reference=0.0)
+    offset = rot_z(yaw) @ offset_local
+
+    def eef_for(bottom_z: float) -> np.ndarray:
+        origin = np.array([target.origin_xy[0], target.origin_xy[1], bottom_z + bottom_below_origin])
+        return origin - offset
+
+    release = eef_for(target.bottom_z)
+    release[2] = max(release[2], target.min_eef_z)
+    obstacles = travel_height(scene, exclude=(name, *exclude_from_travel))
+    carry_z = max(eef[2], release[2] + 0.10, obstacles + TRAVEL_CLEARANCE + (eef[2] - scene.box(name).bottom))
+    yield from motion.lift_to(carry_z)
+    carry = release.copy()
+    carry[2] = carry_z
+    yield from motion.move(carry, yaw=yaw, tol=0.012, rot_tol=0.06, max_steps=200)
+    yield from motion.move(release, tol=0.006, rot_tol=0.06, max_steps=100, speed=0.6, stall=6)
+    yield from motion.hold(release_wait, release)
+    yield from motion.open_gripper()
+    yield from motion.lift_to(scene.eef_pos()[2] + RETREAT_HEIGHT, max_steps=40)
+
+
+def pick_and_place(
+    motion: Motion,
+    name: str,
+    placement_fn: Callable[[Scene], Placement],
+    grasp_fn: Callable[[Scene, str], Grasp] = box_grasp,
+    exclude_from_travel: tuple[str, ...] = (),
+) -> Actions:
+    """``pick`` then ``place``; the gripper stays closed in between."""
+    yield from pick(motion, name, grasp_fn)
+    motion.grip = CLOSE
+    yield from place(motion, name, placement_fn, exclude_from_travel)

@@ -1,0 +1,67 @@
+"""Where a held object should go: its body origin's target xy, the height of its bottom, its yaw.
+
+LIBERO's predicates test the *body origin*: ``In(a, region)`` wants it inside the region's box (and
+contact with the region's parent); ``On(a, b)`` wants it above ``b``'s origin within 3 cm in xy and in
+contact; ``On(a, site)`` wants it within the site's xy half-sizes, 0–10 cm above the site's top.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from flip_rl.envs.experts.scene import Scene
+
+RELEASE_CLEARANCE = 0.015  # object bottom this far above the support when released (m)
+
+
+@dataclass
+class Placement:
+    """``origin_xy`` (2,) target of the object's body origin; ``bottom_z`` release height of its bottom
+    (m); ``align_yaw``: if set, the world yaw (rad) the object's narrow horizontal axis should take."""
+
+    origin_xy: np.ndarray
+    bottom_z: float
+    align_yaw: float | None = None
+    min_eef_z: float = -np.inf  # keep the hand's palm above a container's rim
+
+
+PALM_ABOVE_EEF = 0.023  # the palm (21 cm across the fingers) starts this far above robot0_eef_pos (m)
+RIM_CLEARANCE = 0.01
+
+
+def into_region(
+    scene: Scene, region: str, offset_xy: np.ndarray | None = None, palm_above_rim: bool = True
+) -> Placement:
+    """Into a container region (basket, caddy compartment, drawer, microwave): centred, low, aligned.
+
+    With ``palm_above_rim`` the object is released no lower than where the palm clears the top of
+    the region's parent object (the palm is wider than a basket), so it may drop the last cm.
+    """
+    box = scene.region_box(region)
+    total = np.abs(box.rotation @ box.half)  # LIBERO's in_box uses |R·size| as world half-extents
+    xy = box.center[:2] + (np.zeros(2) if offset_xy is None else offset_xy)
+    align = None
+    if min(total[:2]) < 0.7 * max(total[:2]):
+        align = 0.0 if total[0] < total[1] else np.pi / 2
+    parent = scene.site_parent(region)
+    min_eef = -np.inf
+    if palm_above_rim and parent is not None and parent in scene.objects():
+        min_eef = scene.box(parent).top - PALM_ABOVE_EEF + RIM_CLEARANCE
+    bottom = float(box.center[2] - total[2]) + RELEASE_CLEARANCE
+    return Placement(origin_xy=xy, bottom_z=bottom, align_yaw=align, min_eef_z=min_eef)
+
+
+def onto_object(scene: Scene, support: str) -> Placement:
+    """Onto another object (a plate): origin above the support's origin, bottom just above its top."""
+    origin = scene.pos(support)
+    return Placement(origin_xy=origin[:2].copy(), bottom_z=scene.box(support).top + RELEASE_CLEARANCE)
+
+
+def onto_site(scene: Scene, site: str, offset_xy: np.ndarray | None = None) -> Placement:
+    """Onto a flat site region (a stove's cook region, a table zone): centred, just above its top."""
+    box = scene.region_box(site)
+    xy = box.center[:2] + (np.zeros(2) if offset_xy is None else offset_xy)
+    top = float(box.center[2] + abs(box.half[2]))
+    return Placement(origin_xy=xy, bottom_z=top + RELEASE_CLEARANCE)
