@@ -1,0 +1,156 @@
+"""FLIP on LIBERO, end to end: collect → annotate → train the five modules → plan → evaluate → report.
+
+    python recipes/flip_libero.py                                   # tiny preset, a 2-core CPU
+    python recipes/flip_libero.py preset=paper data.hdf5=/data/libero_10   # official LIBERO files, GPU
+    python recipes/flip_libero.py stages=[train_action,eval] action.train.steps=100
+
+Everything lands in ``run_dir`` (config.json, demos/, store/, one folder per module with ckpt/ and logs/,
+stages/<stage>.json, report.md). A rerun skips finished stages and resumes interrupted training from its
+last checkpoint. Overrides are ``key=value`` pairs of :mod:`flip_rl.config` (plus ``preset`` and ``stages``).
+"""
+
+from __future__ import annotations
+
+import json
+import sys
+import time
+from collections.abc import Callable
+from pathlib import Path
+from typing import Any
+
+from omegaconf import OmegaConf
+
+from flip_rl.config import FlipConfig, config_to_dict, load_config
+from flip_rl.errors import InputError
+from flip_rl.io import write_text_atomic
+
+RECIPE_CONFIG = Path(__file__).with_name("config.yaml")
+
+
+class Run:
+    """The run directory and the bookkeeping of finished stages."""
+
+    def __init__(self, cfg: FlipConfig):
+        self.cfg = cfg
+        self.dir = Path(cfg.run_dir)
+        self.stages_dir = self.dir / "stages"
+
+    @property
+    def demos(self) -> Path:
+        return Path(self.cfg.data.hdf5) if self.cfg.data.hdf5 else self.dir / "demos"
+
+    @property
+    def store(self) -> Path:
+        return self.dir / "store"
+
+    def module_dir(self, name: str) -> Path:
+        return self.dir / name
+
+    def done(self, stage: str) -> dict[str, Any] | None:
+        path = self.stages_dir / f"{stage}.json"
+        return json.loads(path.read_text()) if path.exists() else None
+
+    def finish(self, stage: str, result: dict[str, Any]) -> None:
+        write_text_atomic(self.stages_dir / f"{stage}.json", json.dumps(result, indent=2, default=str))
+
+
+# -- stages ----------------------------------------------------------------------------------------
+def stage_collect(run: Run) -> dict[str, Any]:
+    from flip_rl.collectors.demos import collect_demos
+
+    cfg = run.cfg
+    if cfg.data.hdf5:
+        return {"skipped": f"using LIBERO files in {cfg.data.hdf5}", "where": cfg.data.hdf5}
+    files = collect_demos(
+        suite=cfg.env.suite,
+        tasks=list(cfg.env.tasks),
+        episodes=cfg.collect.episodes_per_task,
+        image_size=cfg.env.image_size,
+        views=list(cfg.env.views),
+        out=run.demos,
+        init_state_offset=cfg.collect.init_state_offset,
+        workers=cfg.collect.workers,
+    )
+    return {"where": str(run.demos), "files": [str(f) for f in files]}
+
+
+STAGES: dict[str, Callable[[Run], dict[str, Any]]] = {
+    "collect": stage_collect,
+}
+ALL_STAGES = OmegaConf.load(RECIPE_CONFIG).stages
+
+
+# -- entry point -----------------------------------------------------------------------------------
+def parse_args(argv: list[str]) -> tuple[FlipConfig, list[str]]:
+    """``preset=``, ``stages=[...]`` and config overrides → (config, stages). Bad input raises InputError."""
+    recipe = OmegaConf.load(RECIPE_CONFIG)
+    preset, stages, overrides = recipe.preset, list(recipe.stages), []
+    for arg in argv:
+        if "=" not in arg:
+            raise InputError(f"argument {arg!r} is not of the form key=value (e.g. preset=paper)")
+        key, value = arg.split("=", 1)
+        if key == "preset":
+            preset = value
+        elif key == "stages":
+            stages = list(OmegaConf.from_dotlist([f"s={value}"]).s)
+        else:
+            overrides.append(arg)
+    cfg = load_config(preset, overrides)
+    if preset != "tiny" and not any(o.startswith("run_dir=") for o in overrides):
+        cfg.run_dir = f"runs/{preset}"
+    unknown = [s for s in stages if s not in ALL_STAGES]
+    if unknown:
+        raise InputError(f"unknown stage(s) {unknown}; expected some of {list(ALL_STAGES)}")
+    if cfg.data.hdf5 and not Path(cfg.data.hdf5).exists():
+        raise InputError(f"data.hdf5={cfg.data.hdf5}: no such file or folder (expected LIBERO HDF5 demos)")
+    return cfg, stages
+
+
+def check_run_dir(run: Run) -> None:
+    """A run directory made with another config is refused before any long work starts."""
+    saved = run.dir / "config.json"
+    current = config_to_dict(run.cfg)
+    if saved.exists():
+        from flip_rl.trainers.checkpoint import config_mismatches
+
+        previous = json.loads(saved.read_text())
+        diffs = [d for d in config_mismatches(previous, current) if not d.startswith(("stages", "eval."))]
+        if diffs:
+            raise InputError(
+                f"run_dir {run.dir} was made with another config ({len(diffs)} differences, e.g. {diffs[0]}); "
+                "use another run_dir=... or delete it"
+            )
+    run.dir.mkdir(parents=True, exist_ok=True)
+    write_text_atomic(saved, json.dumps(current, indent=2))
+
+
+def main(argv: list[str] | None = None) -> int:
+    try:
+        cfg, stages = parse_args(sys.argv[1:] if argv is None else argv)
+        run = Run(cfg)
+        check_run_dir(run)
+    except InputError as e:
+        print(f"flip_libero: error: {e}", file=sys.stderr)
+        return 2
+    print(f"flip_libero: preset={cfg.preset} run_dir={run.dir} stages={stages}")
+    for stage in stages:
+        if run.done(stage) is not None:
+            print(f"[{stage}] done already, skipped ({run.stages_dir / (stage + '.json')})")
+            continue
+        if stage not in STAGES:
+            print(f"[{stage}] not available in this version of the recipe, skipped")
+            continue
+        t0 = time.perf_counter()
+        try:
+            result = STAGES[stage](run)
+        except InputError as e:
+            print(f"flip_libero: error in stage {stage}: {e}", file=sys.stderr)
+            return 2
+        result["seconds"] = round(time.perf_counter() - t0, 1)
+        run.finish(stage, result)
+        print(f"[{stage}] made {result.get('made', result.get('where', ''))} in {result['seconds']} s")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
