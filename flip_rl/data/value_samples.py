@@ -1,0 +1,170 @@
+"""LIV sub-trajectory samples from a clip store's episodes: (start, s_t, s_t+1, goal) states and the language.
+
+A state at step i of an episode is the clip of the ``clip_length`` frames ending at i (frames before 0 are
+frame 0). One sample of the batch (``B`` = batch size, ``c`` = clip length, one camera view)::
+
+    ("liv", "start")     B×c×3×H×W uint8     state at the sub-trajectory start (step 0, or uniform with random_start)
+    ("liv", "goal")      B×c×3×H×W uint8     state at the last step of the episode (what the language describes)
+    ("liv", "pair")      B×(c+1)×3×H×W uint8 frames i-c+1 .. i+1: state s_i = pair[:, :c], s_i+1 = pair[:, 1:]
+    "language_embedding" B×E float32
+    "task_index"         B int64
+    ("liv", "episode")   B int64, ("liv", "step") B int64 (i)
+
+Only successful episodes are sampled (a failed episode's last frame is not its instruction's goal). The same
+random shift (``aug_shift`` pixels, edge-replicated) is applied to every frame of one sample.
+"""
+
+from __future__ import annotations
+
+from collections import OrderedDict
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+
+from flip_rl.config import ValueConfig
+from flip_rl.data.schema import LANGUAGE_EMBEDDING, PIXELS, SUCCESS, TASK_INDEX
+from flip_rl.errors import InputError
+
+START = ("liv", "start")
+GOAL = ("liv", "goal")
+PAIR = ("liv", "pair")
+SAMPLE_EPISODE = ("liv", "episode")
+SAMPLE_STEP = ("liv", "step")
+
+
+def clip_indices(end: torch.Tensor, clip_length: int) -> torch.Tensor:
+    """Frame indices of the clips ending at ``end`` (any shape) → ``end.shape + (clip_length,)``, clamped at 0."""
+    offsets = torch.arange(clip_length, device=end.device) - (clip_length - 1)
+    return (end[..., None] + offsets).clamp(min=0)
+
+
+def shift_frames(frames: torch.Tensor, dx: int, dy: int) -> torch.Tensor:
+    """Translate images ``...×H×W`` by (dx, dy) pixels, replicating the edge (content moves right/down)."""
+    h, w = frames.shape[-2:]
+    rows = (torch.arange(h) - dy).clamp(0, h - 1)
+    cols = (torch.arange(w) - dx).clamp(0, w - 1)
+    return frames[..., rows, :][..., cols]
+
+
+class LIVSubtrajectorySampler:
+    """Draws LIV sub-trajectory batches (layout above) from ``store.episode_ids(split)``.
+
+    Args:
+        store: a ClipStore (``episode_ids``, ``episode``, ``language_table``).
+        split: ``"train"`` or ``"val"``.
+        cfg: :class:`~flip_rl.config.ValueConfig` (clip_length, view, random_start, aug_shift, cache_episodes).
+        augment: random shifts on (default: only for the train split).
+        seed: seed of the sampler's own generator.
+    """
+
+    def __init__(
+        self,
+        store: Any,
+        split: str,
+        cfg: ValueConfig,
+        *,
+        augment: bool | None = None,
+        seed: int = 0,
+    ):
+        self.store = store
+        self.split = split
+        self.cfg = cfg
+        self.clip_length = cfg.clip_length
+        self.augment = (split == "train") if augment is None else augment
+        self.generator = torch.Generator().manual_seed(seed)
+        self._cache: OrderedDict[int, torch.Tensor] = OrderedDict()
+        self.language_table = torch.as_tensor(store.language_table, dtype=torch.float32)
+        self.lengths: dict[int, int] = {}
+        self.tasks: dict[int, int] = {}
+        self.success: dict[int, bool] = {}
+        for eid in store.episode_ids(split):
+            rows = store.episode(eid)
+            info = episode_info(rows)
+            self.lengths[eid], self.tasks[eid], self.success[eid] = (
+                info["length"],
+                info["task"],
+                info["success"],
+            )
+            if info["success"] and len(self._cache) < cfg.cache_episodes:
+                self._cache[eid] = view_pixels(rows, cfg.view, eid)
+        self.episodes = [e for e in self.lengths if self.success[e] and self.lengths[e] >= 2]
+        if not self.episodes:
+            raise InputError(
+                f"clip store split {split!r}: no successful episode of at least 2 frames to train the value on "
+                f"({len(self.lengths)} episodes in the split)"
+            )
+
+    def frames(self, eid: int) -> torch.Tensor:
+        """Pixels of one view of an episode, ``T×3×H×W`` uint8 (kept in a small LRU cache)."""
+        if eid in self._cache:
+            self._cache.move_to_end(eid)
+            return self._cache[eid]
+        pix = view_pixels(self.store.episode(eid), self.cfg.view, eid)
+        self._cache[eid] = pix
+        while len(self._cache) > max(1, self.cfg.cache_episodes):
+            self._cache.popitem(last=False)
+        return pix
+
+    def sample(self, batch_size: int, rank: int = 0) -> TensorDict:
+        """A batch of ``batch_size`` sub-trajectories (``rank`` is accepted for DDP and unused)."""
+        g, c = self.generator, self.clip_length
+        pick = torch.randint(len(self.episodes), (batch_size,), generator=g)
+        starts, goals, pairs, tasks, eids, steps = [], [], [], [], [], []
+        for k in pick.tolist():
+            eid = self.episodes[k]
+            n = self.lengths[eid]
+            frames = self.frames(eid)
+            start = int(torch.randint(n - 1, (1,), generator=g)) if self.cfg.random_start else 0
+            i = int(torch.randint(start, n - 1, (1,), generator=g))  # s_i, s_i+1 with i+1 <= n-1
+            idx = torch.cat(
+                [
+                    clip_indices(torch.tensor(start), c),
+                    clip_indices(torch.tensor(n - 1), c),
+                    clip_indices(torch.tensor(i + 1), c + 1),
+                ]
+            )
+            clip = frames[idx]
+            if self.augment and self.cfg.aug_shift > 0:
+                s = self.cfg.aug_shift
+                dx, dy = (torch.randint(-s, s + 1, (2,), generator=g)).tolist()
+                clip = shift_frames(clip, dx, dy)
+            starts.append(clip[:c])
+            goals.append(clip[c : 2 * c])
+            pairs.append(clip[2 * c :])
+            tasks.append(self.tasks[eid])
+            eids.append(eid)
+            steps.append(i)
+        task = torch.tensor(tasks, dtype=torch.int64)
+        return TensorDict(
+            {
+                START: torch.stack(starts),
+                GOAL: torch.stack(goals),
+                PAIR: torch.stack(pairs),
+                LANGUAGE_EMBEDDING: self.language_table[task],
+                TASK_INDEX: task,
+                SAMPLE_EPISODE: torch.tensor(eids, dtype=torch.int64),
+                SAMPLE_STEP: torch.tensor(steps, dtype=torch.int64),
+            },
+            batch_size=[batch_size],
+        )
+
+    __call__ = sample
+
+
+def view_pixels(rows: TensorDict, view: int, eid: int | str = "?") -> torch.Tensor:
+    """``T×3×H×W`` uint8 pixels of camera ``view`` from an episode's raw rows (``("obs", "pixels")`` T×V×3×H×W)."""
+    pix = rows.get(PIXELS)
+    if pix.dim() != 5:
+        raise InputError(f"clip store episode {eid}: expected pixels T×V×3×H×W, got {tuple(pix.shape)}")
+    if not 0 <= view < pix.shape[1]:
+        raise InputError(f"ValueConfig.view={view}: episode {eid} has {pix.shape[1]} view(s)")
+    return torch.as_tensor(pix[:, view]).contiguous().clone()
+
+
+def episode_info(rows: TensorDict) -> dict[str, Any]:
+    """Length, task index and success (any successful step; True when the rows carry no success) of an episode."""
+    keys = rows.keys(include_nested=True)
+    task = int(rows.get(TASK_INDEX)[0]) if TASK_INDEX in keys else 0
+    success = bool(rows.get(SUCCESS).any()) if SUCCESS in keys else True
+    return {"length": int(rows.batch_size[0]), "task": task, "success": success}

@@ -1,0 +1,253 @@
+"""Training and evaluation of the LIV value module (``flip-rl train value`` / ``flip-rl eval value``).
+
+    result = train(cfg, store, run_dir)           # checkpoints in run_dir/ckpt (EMA weights kept)
+    metrics = evaluate(cfg, store, run_dir)       # value-curve metrics on held-out demos (+ plot)
+    value = load_value_module(run_dir)            # LIVValue rebuilt from the checkpoint's own config
+
+``cfg`` is a :class:`~flip_rl.config.FlipConfig` (its ``value`` section is used) or a ``ValueConfig``;
+``store`` is a ClipStore or the path of one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from flip_rl.config import ValueConfig, config_from_dict
+from flip_rl.data.value_samples import LIVSubtrajectorySampler, episode_info, view_pixels
+from flip_rl.errors import InputError
+from flip_rl.io import write_text_atomic
+from flip_rl.metrics.value import curve_metrics, success_auc
+from flip_rl.modules.value import LIVValue
+from flip_rl.objectives.value import LIVLoss
+from flip_rl.trainers.checkpoint import CheckpointError, load_checkpoint, read_meta
+from flip_rl.trainers.trainer import Trainer
+
+
+def value_config(cfg: Any) -> ValueConfig:
+    """The ValueConfig of a FlipConfig (or the ValueConfig itself)."""
+    vcfg = getattr(cfg, "value", cfg)
+    if not isinstance(vcfg, ValueConfig):
+        raise InputError(f"value trainer: expected a FlipConfig or ValueConfig, got {type(cfg).__name__}")
+    return vcfg
+
+
+def open_store(store: Any, cfg: Any = None) -> Any:
+    """A ClipStore from a store object or a path (shapes from ``cfg`` when it is a FlipConfig)."""
+    if not isinstance(store, (str, Path)):
+        return store
+    path = Path(store)
+    if not path.exists():
+        raise InputError(f"clip store {str(path)!r}: no such directory (make one with `flip-rl annotate`)")
+    from flip_rl.data.store import ClipStore
+
+    kwargs = {}
+    if hasattr(cfg, "data") and hasattr(cfg, "annotate"):
+        kwargs = {"history": cfg.data.history, "future": cfg.annotate.horizon}
+        if hasattr(cfg, "policy"):
+            kwargs["action_horizon"] = cfg.policy.action_horizon
+    return ClipStore.open(path, **kwargs)
+
+
+def _store_shapes(store: Any) -> tuple[int, int]:
+    meta = store.meta
+    try:
+        image_size = meta["image_size"]
+        image_size = int(image_size[0] if isinstance(image_size, (list, tuple)) else image_size)
+    except (KeyError, TypeError, IndexError) as e:
+        raise InputError(f"clip store meta: expected an 'image_size' entry, got {sorted(meta)}") from e
+    embedding_dim = int(meta.get("embedding_dim", torch.as_tensor(store.language_table).shape[-1]))
+    return image_size, embedding_dim
+
+
+def architecture_config(vcfg: ValueConfig, image_size: int, embedding_dim: int) -> dict[str, Any]:
+    """What a checkpoint needs to rebuild the module (the ValueConfig less its training settings)."""
+    value = dataclasses.asdict(vcfg)
+    value.pop("train")
+    return {"value": value, "image_size": image_size, "embedding_dim": embedding_dim}
+
+
+def build_value_module(vcfg: ValueConfig, image_size: int, embedding_dim: int) -> LIVValue:
+    return LIVValue(vcfg, image_size, embedding_dim)
+
+
+def _device(cfg: Any, vcfg: ValueConfig) -> str:
+    top = getattr(cfg, "device", "cpu")
+    return top if vcfg.train.device == "cpu" and top != "cpu" else vcfg.train.device
+
+
+def curve_episodes(store: Any, max_episodes: int | None = None, split: str = "val") -> list[tuple[int, int]]:
+    """(episode id, task index) of successful episodes of ``split`` (the train split if val has none)."""
+    out = []
+    for s in (split, "train") if split != "train" else ("train",):
+        for eid in store.episode_ids(s):
+            info = episode_info(store.episode(eid))
+            if info["success"] and info["length"] >= 2:
+                out.append((eid, info["task"]))
+        if out:
+            break
+    return out[:max_episodes] if max_episodes else out
+
+
+def failed_episodes(store: Any) -> list[tuple[int, int]]:
+    """(episode id, task index) of every failed episode, in any split (none are trained on)."""
+    out = []
+    for split in ("train", "val"):
+        for eid in store.episode_ids(split):
+            info = episode_info(store.episode(eid))
+            if not info["success"] and info["length"] >= 1:
+                out.append((eid, info["task"]))
+    return out
+
+
+@torch.no_grad()
+def value_curves(module: LIVValue, store: Any, episodes: list[tuple[int, int]]) -> list[torch.Tensor]:
+    """Value curves (one ``T`` tensor per episode) of ``module`` under each episode's own instruction."""
+    language = torch.as_tensor(store.language_table, dtype=torch.float32)
+    batch = module.network.cfg.eval_batch
+    return [
+        module.value_curve(view_pixels(store.episode(eid), module.network.view, eid), language[task], batch)
+        for eid, task in episodes
+    ]
+
+
+@torch.no_grad()
+def value_metrics(module: LIVValue, store: Any, split: str = "val") -> dict[str, Any]:
+    """Curve metrics on held-out successful demos, success AUC where failures exist, and language swaps."""
+    module.eval()
+    episodes = curve_episodes(store, split=split)
+    if not episodes:
+        raise InputError("value eval: the store has no successful episode to draw value curves on")
+    curves = value_curves(module, store, episodes)
+    out: dict[str, Any] = curve_metrics(curves)
+    out["value_first"] = float(sum(c[0] for c in curves) / len(curves))
+    out["value_last"] = float(sum(c[-1] for c in curves) / len(curves))
+    language = torch.as_tensor(store.language_table, dtype=torch.float32)
+    n_tasks = language.shape[0]
+    if n_tasks > 1:  # the goal state under another task's instruction should score lower
+        wrong = []
+        for (eid, task), curve in zip(episodes, curves, strict=True):
+            other = language[(task + 1) % n_tasks]
+            v = module.value_curve(view_pixels(store.episode(eid), module.network.view, eid), other)
+            wrong.append(float(curve[-1] - v[-1]))
+        out["goal_margin_vs_other_language"] = sum(wrong) / len(wrong)
+    failures = failed_episodes(store)
+    out["n_failures"] = len(failures)
+    if failures:
+        fail_curves = value_curves(module, store, failures)
+        out["success_auc"] = success_auc([float(c[-1]) for c in curves], [float(c[-1]) for c in fail_curves])
+    else:
+        out["success_auc"] = math.nan
+    out["split"] = split if episodes and episodes[0][0] in store.episode_ids(split) else "train"
+    out["episodes"] = [e for e, _ in episodes]
+    return out
+
+
+def train(cfg: Any, store: Any, run_dir: str | Path) -> dict[str, Any]:
+    """Train the LIV value module on ``store``; checkpoints (EMA kept) go to ``run_dir/ckpt``.
+
+    Returns the Trainer's summary plus ``ckpt`` (latest checkpoint path) and ``val`` (held-out loss terms and
+    value-curve metrics of the EMA weights).
+    """
+    vcfg = value_config(cfg)
+    store = open_store(store, cfg)
+    image_size, embedding_dim = _store_shapes(store)
+    tcfg = dataclasses.replace(vcfg.train, device=_device(cfg, vcfg))
+    module = build_value_module(vcfg, image_size, embedding_dim)
+    loss = LIVLoss(module, vcfg)
+    train_samples = LIVSubtrajectorySampler(store, "train", vcfg, seed=tcfg.seed)
+    try:
+        val_samples = LIVSubtrajectorySampler(store, "val", vcfg, augment=False, seed=tcfg.seed + 1)
+    except InputError:
+        val_samples = None
+
+    def validate(ema: torch.nn.Module) -> dict[str, float]:
+        metrics: dict[str, float] = {}
+        device = next(ema.parameters()).device
+        if val_samples is not None:
+            val_loss = LIVLoss(ema, vcfg)
+            val_samples.generator.manual_seed(tcfg.seed + 1)  # the same held-out batches every time
+            sums: dict[str, float] = {}
+            for _ in range(vcfg.val_batches):
+                terms = val_loss(val_samples.sample(tcfg.batch_size).to(device))
+                for k, v in terms.items():
+                    sums[k] = sums.get(k, 0.0) + float(v)
+            metrics.update({k: v / vcfg.val_batches for k, v in sums.items()})
+            metrics["loss"] = sum(v for k, v in metrics.items() if k.startswith("loss_"))
+        curves = value_metrics(ema, store)
+        metrics.update({k: float(v) for k, v in curves.items() if isinstance(v, (int, float))})
+        return metrics
+
+    trainer = Trainer(
+        "value",
+        module,
+        loss,
+        train_samples.sample,
+        tcfg,
+        run_dir,
+        config=architecture_config(vcfg, image_size, embedding_dim),
+        validate=validate,
+    )
+    result = trainer.train()
+    result["ckpt"] = str(trainer.ckpt.latest())
+    return result
+
+
+def _resolve_ckpt(ckpt: str | Path) -> Path:
+    path = Path(ckpt)
+    if not path.exists():
+        raise CheckpointError(f"value checkpoint {str(path)!r}: no such directory")
+    if (path / "ckpt").is_dir() and not (path / "meta.json").exists() and not (path / "latest").exists():
+        path = path / "ckpt"
+    return path
+
+
+def load_value_module(ckpt_dir: str | Path, device: str | torch.device = "cpu") -> LIVValue:
+    """Rebuild the :class:`LIVValue` of a checkpoint from its saved config and load its EMA weights.
+
+    ``ckpt_dir`` is a run directory (holding ``ckpt/``), a checkpoint directory (holding ``latest``) or one
+    ``step_*`` checkpoint.
+    """
+    path = _resolve_ckpt(ckpt_dir)
+    meta = read_meta(path)
+    saved = meta.get("config", {})
+    if "value" not in saved or "image_size" not in saved:
+        raise CheckpointError(f"{path}: not a value-module checkpoint (config keys {sorted(saved)})")
+    value = dict(saved["value"])
+    value["pretrained_path"] = None  # the checkpoint holds the weights
+    vcfg = config_from_dict(ValueConfig, value)
+    module = build_value_module(vcfg, int(saved["image_size"]), int(saved["embedding_dim"]))
+    load_checkpoint(path, {"ema": module}, map_location="cpu")
+    return module.to(device).eval()
+
+
+def evaluate(cfg: Any, store: Any, ckpt: str | Path, out_dir: str | Path | None = None) -> dict[str, Any]:
+    """Value-curve metrics of a checkpoint on ``store``; with ``out_dir``, also writes
+    ``value_metrics.json`` and ``value_curves.png`` there."""
+    if store is None:
+        store = getattr(getattr(cfg, "data", None), "store", None)
+        if store is None or not Path(store).exists():
+            raise InputError("eval value: give the clip store (--store STORE)")
+    module = load_value_module(ckpt)
+    store = open_store(store, cfg)
+    metrics = value_metrics(module, store)
+    metrics["ckpt"] = str(ckpt)
+    metrics["clip_length"] = module.clip_length
+    if out_dir is not None:
+        from flip_rl.viz.values import plot_value_curves
+
+        out_dir = Path(out_dir)
+        out_dir.mkdir(parents=True, exist_ok=True)
+        episodes = curve_episodes(store, module.network.cfg.max_plot_episodes)
+        curves = value_curves(module, store, episodes)
+        titles = [f"ep {e}: {store.tasks[t].get('language_instruction', t)}" for e, t in episodes]
+        label = f"clip_length={module.clip_length}"
+        plot_value_curves({label: curves}, out_dir / "value_curves.png", titles, module.value_scale)
+        write_text_atomic(out_dir / "value_metrics.json", json.dumps(metrics, indent=2, default=str))
+        metrics["plot"] = str(out_dir / "value_curves.png")
+    return metrics
