@@ -7,18 +7,10 @@ import numpy as np
 import pytest
 
 from flip_rl.envs.libero_tasks import init_states
-from flip_rl.envs.replay import StateRenderer
 from flip_rl.errors import InputError
 
-SIZE = 32
+SIZE = 32  # as in conftest.py
 VISUAL_GROUP = np.array([0, 1, 0, 0, 0, 0], dtype=np.uint8)  # robosuite renders visual geoms only
-
-
-@pytest.fixture(scope="module")
-def renderer():
-    r = StateRenderer("libero_10", 0, image_size=SIZE, depth=True, segmentation=True)
-    yield r
-    r.close()
 
 
 @pytest.fixture(scope="module")

@@ -1,0 +1,287 @@
+"""LIBERO as a TorchRL env with flip_rl's schema: upright multi-view pixels, proprio, replayable sim state.
+
+    env = make_libero_env("libero_10", 0, image_size=64, views=("agentview", "robot0_eye_in_hand"))
+    td = env.reset()                       # settled at LIBERO's fixed init state (cycled, or init_state_id)
+    td["obs", "pixels"]                    # V×3×H×W uint8, upright (rows flipped from MuJoCo's buffer)
+    td["obs", "proprio"]                   # 15 float32 (see flip_rl.envs.observations)
+    td["obs", "sim_state"]                 # S float64, env.raw_env.sim.get_state().flatten()
+    td["language_instruction"], td["success"]
+
+``views=()`` builds no offscreen renderer (physics only, ~16 ms/step): scripted experts run this way and
+frames are re-rendered later from ``("obs","sim_state")`` with :class:`flip_rl.envs.replay.StateRenderer`.
+A privileged policy can read ``env.raw_env`` (LIBERO's ``ControlEnv``; ``env.raw_env.env`` is robosuite's
+env, rebuilt by every reset) and ``env.last_raw_obs`` (LIBERO's observation dict of the last step).
+Built on TorchRL's :class:`~torchrl.envs.LiberoWrapper` (init-state selection, termination on success).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from torchrl.data.tensor_specs import Bounded, Categorical, Composite, NonTensor, Unbounded
+from torchrl.envs.libs.libero import LiberoWrapper
+
+from flip_rl.envs.libero_tasks import LiberoTask, get_task, init_states
+from flip_rl.envs.observations import PROPRIO_DIM, proprio_from_raw_obs
+from flip_rl.envs.raw_env import make_raw_env
+from flip_rl.envs.rendering import set_antialias, upright
+from flip_rl.errors import InputError
+
+DEFAULT_VIEWS = ("agentview", "robot0_eye_in_hand")
+
+
+class FlipLiberoEnv(LiberoWrapper):
+    """TorchRL's ``LiberoWrapper`` with flip_rl's observation keys (module docstring).
+
+    Differences from TorchRL's: images of any number of views (or none), flipped by rows only (TorchRL's
+    ``flip_image`` rotates by 180°, which also mirrors columns), the flattened MuJoCo state per step,
+    anti-aliasing control re-applied after every reset (LIBERO's reset rebuilds the simulator and its
+    render context), no rendering during the settle steps, and frames rendered after ``mj_forward`` so
+    that they are exactly the frames of the recorded state (robosuite renders right after ``mj_step``,
+    i.e. with the previous substep's kinematics, so replaying its states would not reproduce them).
+    Low-dimensional observations are computed at that same refreshed state.
+    """
+
+    def __init__(
+        self,
+        env: Any,
+        *,
+        task: LiberoTask | None = None,
+        views: Sequence[str] = DEFAULT_VIEWS,
+        image_size: int = 64,
+        antialias: bool = False,
+        **kwargs: Any,
+    ):
+        self.views = tuple(views)
+        self._image_size = int(image_size)
+        self.antialias = bool(antialias)
+        self.task = task
+        self.last_raw_obs: dict[str, np.ndarray] | None = None
+        self.current_init_state_id: int | None = None
+        kwargs.setdefault("flip_image", False)
+        super().__init__(env, camera=self.views[0] if self.views else "agentview", **kwargs)
+
+    # -- access for privileged policies -------------------------------------------------------------
+
+    @property
+    def raw_env(self) -> Any:
+        """LIBERO's ``ControlEnv`` (``.env`` is the robosuite env, ``.sim`` its current ``MjSim``)."""
+        return self._env
+
+    @property
+    def sim(self) -> Any:
+        return self._env.sim
+
+    # -- specs and observations ---------------------------------------------------------------------
+
+    def _make_specs(self, env: Any) -> None:
+        low, high = env.env.action_spec
+        self._action_dim = len(low)
+        obs = self._raw_reset(env)
+        state_dim = int(env.sim.get_state().flatten().shape[0])
+        observation = Composite(
+            proprio=Unbounded(shape=(PROPRIO_DIM,), dtype=torch.float32, device=self.device),
+            sim_state=Unbounded(shape=(state_dim,), dtype=torch.float64, device=self.device),
+            shape=(),
+        )
+        if self.views:
+            pixels = self._read_pixels(obs)
+            observation["pixels"] = Unbounded(shape=pixels.shape, dtype=torch.uint8, device=self.device)
+        self.observation_spec = Composite(
+            obs=observation,
+            language_instruction=NonTensor(shape=(), example_data=self.instruction, device=self.device),
+            success=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            shape=(),
+        )
+        if self.group_repeats is not None:
+            self.observation_spec["group_id"] = Unbounded(shape=(1,), dtype=torch.int64, device=self.device)
+        self.action_spec = Bounded(
+            low=torch.as_tensor(low, dtype=torch.float32),
+            high=torch.as_tensor(high, dtype=torch.float32),
+            shape=(self._action_dim,),
+            dtype=torch.float32,
+            device=self.device,
+        )
+        self.reward_spec = Bounded(low=0.0, high=1.0, shape=(1,), device=self.device)
+        self.done_spec = Composite(
+            done=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            terminated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            truncated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            shape=(),
+        )
+
+    def _read_pixels(self, obs: dict) -> torch.Tensor:
+        from robosuite import macros
+
+        frames = []
+        for view in self.views:
+            image = obs[f"{view}_image"]
+            if macros.IMAGE_CONVENTION == "opengl":
+                image = upright(image)
+            frames.append(torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1))
+        return torch.stack(frames)
+
+    def _read_obs(self, obs: dict, *, success: bool) -> TensorDict:
+        self.last_raw_obs = obs
+        out = TensorDict(
+            {
+                "obs": {
+                    "proprio": torch.from_numpy(proprio_from_raw_obs(obs)),
+                    "sim_state": torch.from_numpy(self._env.sim.get_state().flatten().astype(np.float64)),
+                },
+                "success": torch.tensor([success], dtype=torch.bool),
+            },
+            batch_size=[],
+            device=self.device,
+        )
+        if self.views:
+            out["obs", "pixels"] = self._read_pixels(obs)
+        out.set_non_tensor("language_instruction", self.instruction)
+        if self.group_repeats is not None:
+            out["group_id"] = torch.tensor([self._current_group], dtype=torch.int64)
+        return out
+
+    # -- observing, reset, step ---------------------------------------------------------------------
+
+    def _disable_robosuite_cameras(self, env: Any) -> None:
+        # we render the cameras ourselves in _observe(): robosuite renders right after mj_step, with
+        # kinematics of the previous physics substep, so its frames would not match the recorded state
+        for view in self.views:
+            observable = env.env._observables.get(f"{view}_image")
+            if observable is not None:
+                observable.set_enabled(False)
+
+    def _observe(self, env: Any) -> dict:
+        """LIBERO's observation dict at the current state, kinematics refreshed, cameras rendered here."""
+        from robosuite import macros
+
+        env.sim.forward()
+        obs = dict(env.env._get_observations(force_update=True))
+        if self.views:
+            set_antialias(env.sim, self.antialias)  # no-op unless the context was rebuilt
+            size = self._image_size
+            for view in self.views:
+                raw = env.sim.render(camera_name=view, width=size, height=size, depth=False)
+                obs[f"{view}_image"] = raw if macros.IMAGE_CONVENTION == "opengl" else raw[::-1]
+        return obs
+
+    def _raw_reset(self, env: Any, init_state: np.ndarray | None = None) -> dict:
+        """LIBERO reset (rebuilds the sim) → anti-aliasing → init state → settle steps without rendering."""
+        self._disable_robosuite_cameras(env)
+        env.reset()
+        if init_state is not None:
+            env.set_init_state(init_state)
+        for _ in range(self.settle_steps):
+            env.step(self._dummy_action)
+        return self._observe(env)
+
+    def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        init_state = self._select_init_state()
+        self.current_init_state_id = self._current_init_state_index
+        obs = self._raw_reset(self._env, init_state)
+        self._elapsed = 0
+        if self.group_repeats is not None:
+            if self.group_id_mode == "init_state":
+                group = self._current_init_state_index
+            else:
+                group = self._episode_count // self.group_repeats
+            self._current_group = self.group_id_offset + group
+        out = self._read_obs(obs, success=bool(self._env.check_success()))
+        self._episode_count += 1
+        out.update(self.full_done_spec.zero())
+        return out
+
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
+        self._env.step(action)
+        self._elapsed += 1
+        obs = self._observe(self._env)
+        success = bool(self._env.check_success())
+        truncated = self.max_episode_steps is not None and self._elapsed >= self.max_episode_steps
+        out = self._read_obs(obs, success=success)
+        out["reward"] = torch.tensor([float(success)])
+        out["terminated"] = torch.tensor([success], dtype=torch.bool)
+        out["truncated"] = torch.tensor([truncated and not success], dtype=torch.bool)
+        out["done"] = torch.tensor([success or truncated], dtype=torch.bool)
+        return out
+
+    def set_init_state_id(self, index: int) -> None:
+        """Use LIBERO's fixed init state ``index`` for the following resets (``init_state_mode="fixed"``)."""
+        if not 0 <= int(index) < len(self.init_states):
+            raise InputError(f"init state id {index} out of range (this task has {len(self.init_states)})")
+        self.init_state_mode = "fixed"
+        self.init_state_id = int(index)
+
+    def close(self, *, raise_if_closed: bool = True) -> None:
+        try:
+            self._env.close()
+        except Exception:  # noqa: BLE001 - GL teardown errors at close are harmless
+            pass
+        self.is_closed = True
+
+
+def make_libero_env(
+    suite: str = "libero_10",
+    task_id: int = 0,
+    image_size: int = 64,
+    views: Sequence[str] = DEFAULT_VIEWS,
+    init_state_id: int | None = None,
+    settle_steps: int = 20,
+    max_episode_steps: int = 600,
+    antialias: bool = False,
+    device: str | torch.device = "cpu",
+    *,
+    init_state_mode: Literal["cycle", "fixed", "random"] | None = None,
+    env_kwargs: dict | None = None,
+    **kwargs: Any,
+) -> FlipLiberoEnv:
+    """A LIBERO task as a TorchRL env (module docstring for the keys).
+
+    Resets start at LIBERO's fixed init states: ``init_state_id`` (fixed) if given, else cycling through
+    them from 0 (``init_state_mode`` overrides). ``settle_steps`` no-op steps follow (never recorded:
+    after ``set_init_state`` free objects start slightly inside the table on mujoco 3.x). Episodes end
+    at the first successful step (terminated) or after ``max_episode_steps`` (truncated).
+    Extra ``kwargs`` go to TorchRL's ``LiberoWrapper`` (e.g. ``group_repeats``).
+    """
+    if int(image_size) <= 0:
+        raise InputError(f"image_size must be a positive int, got {image_size!r}")
+    if int(settle_steps) < 0:
+        raise InputError(f"settle_steps must be >= 0, got {settle_steps!r}")
+    task = get_task(suite, int(task_id))
+    views = tuple(views)
+    raw = make_raw_env(
+        task.bddl_file,
+        image_size=image_size,
+        views=views,
+        antialias=antialias,
+        horizon=int(max_episode_steps) + int(settle_steps) + 100,
+        **(env_kwargs or {}),
+    )
+    states = init_states(suite, int(task_id))
+    if init_state_mode is None:
+        init_state_mode = "fixed" if init_state_id is not None else "cycle"
+    if init_state_id is not None and not 0 <= int(init_state_id) < len(states):
+        raise InputError(
+            f"init_state_id {init_state_id} out of range ({task.name} has {len(states)} init states)"
+        )
+    env = FlipLiberoEnv(
+        raw,
+        task=task,
+        views=views,
+        image_size=int(image_size),
+        antialias=antialias,
+        instruction=task.language,
+        init_states=states,
+        init_state_mode=init_state_mode,
+        init_state_id=int(init_state_id or 0),
+        max_episode_steps=int(max_episode_steps),
+        settle_steps=int(settle_steps),
+        device=device,
+        **kwargs,
+    )
+    env.task_suite, env.task_id = suite, int(task_id)
+    return env
