@@ -44,6 +44,9 @@ class CollectConfig:
     init_state_offset: int = 0
     workers: int = 1
     max_attempts_factor: int = 2  # try at most factor × episodes init states per task
+    max_steps: int = 1000  # step limit of one expert episode (LIBERO-10 demos run ~300-700 steps)
+    steps_after_finished: int = 20  # end a failing episode this many steps after the expert's plan ended
+    frames_per_batch: int = 64  # polling granularity of the TorchRL collector (whole episodes are yielded)
 
 
 @dataclass
@@ -53,7 +56,16 @@ class AnnotateConfig:
     grid: int = 8  # grid × grid query points per view
     horizon: int = 8  # L, frames per track (points[:, 0] is the grid)
     tracker: str = "sim"  # sim | opencv | cotracker
-    cotracker_path: str | None = None
+    cotracker_path: str | None = None  # local torch.hub dir (with hubconf.py) or a checkpoint file
+    cotracker_model: str = "cotracker3_offline"  # hub entry point used with a torch.hub dir
+    # sim tracker: a point is occluded when deeper than the rendered depth by more than abs + rel·depth (m)
+    depth_tolerance: float = 0.01
+    depth_tolerance_rel: float = 0.02
+    # opencv tracker: DIS preset, finest pyramid level, forward-backward error threshold abs + rel·|flow| (px)
+    opencv_preset: str = "medium"  # ultrafast | fast | medium
+    opencv_finest_scale: int = 0
+    fb_abs_threshold: float = 1.0
+    fb_rel_threshold: float = 0.1
 
 
 @dataclass

@@ -65,3 +65,34 @@ def tracks_td(points: np.ndarray | torch.Tensor, visible: np.ndarray | torch.Ten
     points = torch.as_tensor(np.asarray(points, dtype=np.float32))
     visible = torch.as_tensor(np.asarray(visible, dtype=bool))
     return TensorDict({FLOW_POINTS: points, FLOW_VISIBLE: visible}, batch_size=[points.shape[0]])
+
+
+TRACKERS = ("sim", "opencv", "cotracker")
+
+
+def make_tracker(cfg: Any, *, renderer: Any = None) -> Tracker:
+    """The tracker ``cfg.tracker`` names (``cfg`` an :class:`~flip_rl.config.AnnotateConfig`).
+
+    ``sim`` needs ``renderer`` (a StateRenderer with depth and segmentation, per scene)."""
+    if cfg.tracker == "sim":
+        from flip_rl.annotate.sim_tracker import SimTracker
+
+        if renderer is None:
+            raise InputError("the sim tracker needs a StateRenderer of the episode's scene")
+        return SimTracker(
+            renderer, depth_tolerance=cfg.depth_tolerance, depth_tolerance_rel=cfg.depth_tolerance_rel
+        )
+    if cfg.tracker == "opencv":
+        from flip_rl.annotate.opencv_tracker import OpenCVTracker
+
+        return OpenCVTracker(
+            preset=cfg.opencv_preset,
+            finest_scale=cfg.opencv_finest_scale,
+            abs_threshold=cfg.fb_abs_threshold,
+            rel_threshold=cfg.fb_rel_threshold,
+        )
+    if cfg.tracker == "cotracker":
+        from flip_rl.annotate.cotracker import CoTrackerAdapter
+
+        return CoTrackerAdapter(cfg.cotracker_path, model_name=cfg.cotracker_model)
+    raise InputError(f"unknown tracker {cfg.tracker!r}; expected one of {TRACKERS}")

@@ -85,8 +85,8 @@ def _row_spec(meta: dict[str, Any]) -> dict[Any, tuple[tuple[int, ...], torch.dt
         EPISODE: ((), torch.int64),
         STEP: ((), torch.int64),
         TASK_INDEX: ((), torch.int64),
-        DONE: ((1,), torch.bool),
-        SUCCESS: ((1,), torch.bool),
+        DONE: ((), torch.bool),
+        SUCCESS: ((), torch.bool),
     }
 
 
@@ -382,13 +382,13 @@ class ClipStore:
         out.set(EPISODE, torch.full((t_len,), eid, dtype=torch.int64))
         out.set(STEP, torch.arange(t_len, dtype=torch.int64))
         out.set(TASK_INDEX, torch.full((t_len,), task, dtype=torch.int64))
-        done = torch.zeros(t_len, 1, dtype=torch.bool)
+        done = torch.zeros(t_len, dtype=torch.bool)
         done[-1] = True
         out.set(DONE, done)
         if SUCCESS in keys:
-            succ = torch.as_tensor(rows.get(SUCCESS)).reshape(t_len, 1).bool()
+            succ = torch.as_tensor(rows.get(SUCCESS)).reshape(t_len).bool()
         else:
-            succ = torch.zeros(t_len, 1, dtype=torch.bool)
+            succ = torch.zeros(t_len, dtype=torch.bool)
             succ[-1] = bool(success)
         out.set(SUCCESS, succ)
         return out
