@@ -79,21 +79,21 @@ class LIVSubtrajectorySampler:
         self.tasks: dict[int, int] = {}
         self.success: dict[int, bool] = {}
         for eid in store.episode_ids(split):
-            rows = store.episode(eid)
-            info = episode_info(rows)
+            info = episode_summary(store, eid)
             self.lengths[eid], self.tasks[eid], self.success[eid] = (
                 info["length"],
                 info["task"],
                 info["success"],
             )
-            if info["success"] and len(self._cache) < cfg.cache_episodes:
-                self._cache[eid] = view_pixels(rows, cfg.view, eid)
         self.episodes = [e for e in self.lengths if self.success[e] and self.lengths[e] >= 2]
         if not self.episodes:
             raise InputError(
                 f"clip store split {split!r}: no successful episode of at least 2 frames to train the value on "
                 f"({len(self.lengths)} episodes in the split)"
             )
+        self.frames(
+            self.episodes[0]
+        )  # reads one episode: a wrong view or pixel layout fails here, not mid-training
 
     def frames(self, eid: int) -> torch.Tensor:
         """Pixels of one view of an episode, ``T×3×H×W`` uint8 (kept in a small LRU cache)."""
@@ -168,3 +168,14 @@ def episode_info(rows: TensorDict) -> dict[str, Any]:
     task = int(rows.get(TASK_INDEX)[0]) if TASK_INDEX in keys else 0
     success = bool(rows.get(SUCCESS).any()) if SUCCESS in keys else True
     return {"length": int(rows.batch_size[0]), "task": task, "success": success}
+
+
+def episode_summary(store: Any, eid: int) -> dict[str, Any]:
+    """Length, task index and success of an episode, from the store's episode table when it has one
+    (``store.episodes``, no pixels read), else from its rows."""
+    table = getattr(store, "episodes", None)
+    if isinstance(table, list) and table and isinstance(table[0], dict):
+        e = next((e for e in table if e.get("episode") == eid), None)
+        if e is not None and {"length", "task_index", "success"} <= set(e):
+            return {"length": int(e["length"]), "task": int(e["task_index"]), "success": bool(e["success"])}
+    return episode_info(store.episode(eid))

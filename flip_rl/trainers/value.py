@@ -19,7 +19,7 @@ from typing import Any
 import torch
 
 from flip_rl.config import ValueConfig, config_from_dict
-from flip_rl.data.value_samples import LIVSubtrajectorySampler, episode_info, view_pixels
+from flip_rl.data.value_samples import LIVSubtrajectorySampler, clip_indices, episode_summary, view_pixels
 from flip_rl.errors import InputError
 from flip_rl.io import write_text_atomic
 from flip_rl.metrics.value import curve_metrics, success_auc
@@ -83,15 +83,21 @@ def _device(cfg: Any, vcfg: ValueConfig) -> str:
 
 def curve_episodes(store: Any, max_episodes: int | None = None, split: str = "val") -> list[tuple[int, int]]:
     """(episode id, task index) of successful episodes of ``split`` (the train split if val has none)."""
-    out = []
-    for s in (split, "train") if split != "train" else ("train",):
+    return _successful_episodes(store, split, max_episodes)[0]
+
+
+def _successful_episodes(
+    store: Any, split: str, max_episodes: int | None = None
+) -> tuple[list[tuple[int, int]], str]:
+    for s in dict.fromkeys((split, "train")):
+        out = []
         for eid in store.episode_ids(s):
-            info = episode_info(store.episode(eid))
+            info = episode_summary(store, eid)
             if info["success"] and info["length"] >= 2:
                 out.append((eid, info["task"]))
         if out:
-            break
-    return out[:max_episodes] if max_episodes else out
+            return (out[:max_episodes] if max_episodes else out), s
+    return [], split
 
 
 def failed_episodes(store: Any) -> list[tuple[int, int]]:
@@ -99,10 +105,14 @@ def failed_episodes(store: Any) -> list[tuple[int, int]]:
     out = []
     for split in ("train", "val"):
         for eid in store.episode_ids(split):
-            info = episode_info(store.episode(eid))
+            info = episode_summary(store, eid)
             if not info["success"] and info["length"] >= 1:
                 out.append((eid, info["task"]))
     return out
+
+
+def _module_device(module: torch.nn.Module) -> torch.device:
+    return next(module.parameters()).device
 
 
 @torch.no_grad()
@@ -120,7 +130,7 @@ def value_curves(module: LIVValue, store: Any, episodes: list[tuple[int, int]]) 
 def value_metrics(module: LIVValue, store: Any, split: str = "val") -> dict[str, Any]:
     """Curve metrics on held-out successful demos, success AUC where failures exist, and language swaps."""
     module.eval()
-    episodes = curve_episodes(store, split=split)
+    episodes, used_split = _successful_episodes(store, split)
     if not episodes:
         raise InputError("value eval: the store has no successful episode to draw value curves on")
     curves = value_curves(module, store, episodes)
@@ -132,9 +142,13 @@ def value_metrics(module: LIVValue, store: Any, split: str = "val") -> dict[str,
     if n_tasks > 1:  # the goal state under another task's instruction should score lower
         wrong = []
         for (eid, task), curve in zip(episodes, curves, strict=True):
+            frames = view_pixels(store.episode(eid), module.network.view, eid)
+            goal = frames[clip_indices(torch.tensor(frames.shape[0] - 1), module.clip_length)]
             other = language[(task + 1) % n_tasks]
-            v = module.value_curve(view_pixels(store.episode(eid), module.network.view, eid), other)
-            wrong.append(float(curve[-1] - v[-1]))
+            v = module.score(
+                goal[None, :, None].to(_module_device(module)), other[None].to(_module_device(module))
+            )
+            wrong.append(float(curve[-1]) - float(v[0]))
         out["goal_margin_vs_other_language"] = sum(wrong) / len(wrong)
     failures = failed_episodes(store)
     out["n_failures"] = len(failures)
@@ -143,7 +157,7 @@ def value_metrics(module: LIVValue, store: Any, split: str = "val") -> dict[str,
         out["success_auc"] = success_auc([float(c[-1]) for c in curves], [float(c[-1]) for c in fail_curves])
     else:
         out["success_auc"] = math.nan
-    out["split"] = split if episodes and episodes[0][0] in store.episode_ids(split) else "train"
+    out["split"] = used_split  # "train" only when the store has no held-out successful demo
     out["episodes"] = [e for e, _ in episodes]
     return out
 

@@ -119,6 +119,17 @@ def test_bad_paths_are_clear_errors(tmp_path):
         load_value_module(tmp_path / "nothing")
 
 
+def test_trains_on_a_clip_store_on_disk(tmp_path):
+    from flip_rl.data.store import write_synthetic_store
+
+    write_synthetic_store(tmp_path / "store", tasks=2, episodes_per_task=2, length=8, image_size=32)
+    cfg = load_config("tiny", SMALL + ["value.train.steps=2", "value.train.batch_size=4"])
+    result = train(cfg, str(tmp_path / "store"), tmp_path / "run")
+    assert result["steps"] == 2
+    out = evaluate(cfg, str(tmp_path / "store"), tmp_path / "run")
+    assert out["split"] == "val" and out["n_failures"] == 0 and out["success_auc"] != out["success_auc"]
+
+
 @pytest.mark.slow
 def test_clip_level_curves_rise_on_held_out_toy_demos(store, tmp_path):
     cfg = load_config("tiny", ["value.train.logger=''", "value.train.steps=200"])  # the tiny preset itself

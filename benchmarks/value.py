@@ -1,0 +1,143 @@
+"""Frame-level (clip_length 1, original LIV) vs clip-level LIV values, trained the same way on one store.
+
+Prints, for each, the value-curve metrics on the store's held-out successful demos (Spearman with time,
+fraction of steps where the value drops, total variation over range), the success AUC where failed episodes
+exist, the goal-state margin over another task's instruction, and training time; writes them with the
+command to ``benchmarks/results/value.md`` and the curves to ``benchmarks/results/value_curves.png``.
+
+    nice python benchmarks/value.py --store /work/data/store_tiny
+    nice python benchmarks/value.py --synthetic        # no real store: write_synthetic_store (say so)
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import shlex
+import sys
+import time
+from pathlib import Path
+
+import torch
+
+from flip_rl.config import load_config
+from flip_rl.data.value_samples import view_pixels
+from flip_rl.trainers.value import curve_episodes, load_value_module, open_store, train, value_metrics
+from flip_rl.viz.values import plot_value_curves
+
+RESULTS = Path(__file__).resolve().parent / "results"
+METRICS = [
+    ("spearman", "Spearman(value, time) ↑"),
+    ("drop_fraction", "steps where value drops ↓"),
+    ("tv_over_range", "total variation / range ↓ (1 = monotone)"),
+    ("success_auc", "success AUC (final state) ↑"),
+    ("goal_margin_vs_other_language", "goal value: own − other instruction ↑"),
+    ("value_first", "mean value at step 0"),
+    ("value_last", "mean value at the last step"),
+    ("seconds", "training time (s)"),
+]
+
+
+def _fmt(v: float) -> str:
+    if isinstance(v, float) and math.isnan(v):
+        return "n/a"
+    return f"{v:.3f}" if abs(v) < 100 else f"{v:.0f}"
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--store", default="/work/data/store_tiny")
+    p.add_argument("--synthetic", action="store_true", help="use write_synthetic_store instead of --store")
+    p.add_argument("--run-dir", default="/tmp/flip_value_bench")
+    p.add_argument("--clip-lengths", type=int, nargs="+", default=[1, 4])
+    p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--results", default=str(RESULTS))
+    p.add_argument("overrides", nargs="*", default=[], help="config overrides, e.g. value.train.steps=300")
+    args = p.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    run_dir = Path(args.run_dir)
+
+    if args.synthetic:
+        from flip_rl.data.store import write_synthetic_store
+
+        store_path = run_dir / "synthetic_store"
+        if not store_path.exists():
+            write_synthetic_store(store_path, tasks=2, episodes_per_task=5, length=40, image_size=64, views=2)
+        source = f"write_synthetic_store({store_path}) — NOT LIBERO data"
+    else:
+        store_path = Path(args.store)
+        source = f"{store_path}"
+    store = open_store(store_path)
+    n_train, n_val = len(store.episode_ids("train")), len(store.episode_ids("val"))
+    print(
+        f"store {source}: {n_train} train / {n_val} val episodes, tasks {[t['language_instruction'] for t in store.tasks]}"
+    )
+
+    results, modules = {}, {}
+    for c in args.clip_lengths:
+        cfg = load_config("tiny", [f"value.clip_length={c}", "value.train.logger=''"] + list(args.overrides))
+        t0 = time.perf_counter()
+        summary = train(cfg, store, run_dir / f"clip{c}")
+        seconds = time.perf_counter() - t0
+        module = load_value_module(run_dir / f"clip{c}")
+        metrics = value_metrics(module, store)
+        metrics["seconds"] = seconds if summary["steps_this_run"] else float("nan")
+        metrics["steps"] = summary["steps"]
+        metrics["first_loss"], metrics["last_loss"] = summary["first_loss"], summary["last_loss"]
+        results[c], modules[c] = metrics, module
+        print(json.dumps({k: v for k, v in metrics.items() if k != "episodes"}, default=str))
+
+    labels = {
+        c: ("frame-level (clip_length 1)" if c == 1 else f"clip-level (clip_length {c})") for c in results
+    }
+    header = "| metric | " + " | ".join(labels[c] for c in results) + " |"
+    lines = [header, "|" + "---|" * (len(results) + 1)]
+    for key, name in METRICS:
+        lines.append(
+            f"| {name} | " + " | ".join(_fmt(float(results[c].get(key, math.nan))) for c in results) + " |"
+        )
+    table = "\n".join(lines)
+    print(table)
+
+    first = next(iter(modules.values()))
+    episodes = curve_episodes(store, first.network.cfg.max_plot_episodes)
+    language = torch.as_tensor(store.language_table, dtype=torch.float32)
+    curves = {labels[c]: [] for c in modules}
+    titles = []
+    for eid, task in episodes:
+        rows = store.episode(eid)
+        titles.append(f"ep {eid}: {store.tasks[task]['language_instruction']}")
+        for c, module in modules.items():
+            curves[labels[c]].append(
+                module.value_curve(view_pixels(rows, module.network.view, eid), language[task])
+            )
+    out_dir = Path(args.results)
+    png = plot_value_curves(curves, out_dir / "value_curves.png", titles, first.value_scale)
+
+    any_res = next(iter(results.values()))
+    command = "nice python benchmarks/value.py " + " ".join(shlex.quote(a) for a in (argv or sys.argv[1:]))
+    md = [
+        "# Value module: frame-level vs clip-level LIV",
+        "",
+        f"Command: `{command}`",
+        "",
+        f"Store: {source} — {n_train} train / {n_val} val episodes, metrics on the {any_res['split']} split's "
+        f"successful episodes {any_res['episodes']}; {any_res['n_failures']} failed episodes for the AUC.",
+        f"Training: tiny preset, {any_res['steps']} steps each, same seed; {torch.get_num_threads()} CPU thread(s).",
+        "",
+        table,
+        "",
+        f"![value curves]({png.name})",
+        "",
+    ]
+    (out_dir / "value.md").write_text("\n".join(md))
+    (out_dir / "value.json").write_text(
+        json.dumps({str(c): r for c, r in results.items()}, indent=2, default=str)
+    )
+    print(f"wrote {out_dir / 'value.md'} and {png}")
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
