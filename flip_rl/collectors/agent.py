@@ -54,6 +54,8 @@ class ActingAgent(TensorDictModuleBase):
         language_encoder: object with ``encode(list[str]) -> N×E`` for ``"language_instruction"``; or give
         language_embedding: a fixed E (or N×E) embedding instead.
         grid: query grid side (K = grid²); default: the policy's number of points.
+        record_plans: keep each plan (flow V×L×K×2, video L×V×3×H×W of the first replanning row) in
+            ``plan_log`` (for episode videos; cleared by the caller).
     """
 
     def __init__(
@@ -66,6 +68,7 @@ class ActingAgent(TensorDictModuleBase):
         language_embedding: torch.Tensor | None = None,
         grid: int | None = None,
         action_key: Any = ACTION,
+        record_plans: bool = False,
     ):
         super().__init__()
         dims = policy.dims
@@ -105,6 +108,8 @@ class ActingAgent(TensorDictModuleBase):
             }
         )
         self._language_cache: dict[str, torch.Tensor] = {}
+        self.record_plans = record_plans
+        self.plan_log: list[dict[str, Any]] = []
         self.reset()
 
     # -- state ---------------------------------------------------------------------------------------
@@ -125,10 +130,10 @@ class ActingAgent(TensorDictModuleBase):
         if self.fixed_language is not None:
             emb = self.fixed_language
             return emb.expand(n, -1) if emb.dim() == 1 else emb
-        texts = flat.get(LANGUAGE, None)
-        if texts is None:
+        if LANGUAGE not in flat.keys():
             raise InputError(f"ActingAgent: the env tensordict has no {LANGUAGE!r} to embed")
-        texts = [texts] if isinstance(texts, str) else list(texts)
+        texts = flat[LANGUAGE]  # a str, or a list of str for batched rows
+        texts = [texts] if isinstance(texts, str) else [str(t) for t in texts]
         texts = texts * n if len(texts) == 1 else texts
         missing = [t for t in set(texts) if t not in self._language_cache]
         if missing:
@@ -208,4 +213,11 @@ class ActingAgent(TensorDictModuleBase):
         self._left[rows] = self.n_action_steps
         self.plan_calls += 1
         self.plan_steps.append(self.calls)
+        if self.record_plans and self.needs_plan:
+            entry = {"step": self.calls}
+            for name, key in (("flow", self.policy.flow_key), ("video", self.policy.video_key)):
+                value = model_td.get(key, None)
+                if value is not None:
+                    entry[name] = value[0].cpu()
+            self.plan_log.append(entry)
         self.last_plan = model_td

@@ -70,10 +70,13 @@ def action_stats(store: Any, split: str = "train") -> tuple[torch.Tensor, torch.
     return low, high
 
 
-def architecture(policy: PlanConditionedDiffusionPolicy) -> dict[str, Any]:
-    """The checkpointed description: network config (without runtime fields) and data dims."""
+def architecture(policy: PlanConditionedDiffusionPolicy, store: Any = None) -> dict[str, Any]:
+    """The checkpointed description: network config (without runtime fields), data dims, and the store's
+    language encoder (the acting agent must embed instructions the same way)."""
     desc = policy.describe()
     desc["policy"] = {k: v for k, v in desc["policy"].items() if k not in RUNTIME_FIELDS}
+    meta = getattr(store, "meta", None)
+    desc["language_encoder"] = meta.get("language_encoder") if isinstance(meta, dict) else None
     return desc
 
 
@@ -171,7 +174,7 @@ def train(cfg: FlipConfig, store: Any, run_dir: str, progress: bool = True) -> d
         sample_batch,
         tc,
         run_dir,
-        config=architecture(policy),
+        config=architecture(policy, store),
         validate=validate,
         progress=progress,
     )
@@ -214,17 +217,27 @@ def load_policy(
         raise CheckpointError(f"{path}: policy config does not fit this version of flip_rl ({e})") from e
     policy = PlanConditionedDiffusionPolicy(pcfg, dims)
     load_checkpoint(path, {"ema": policy}, map_location="cpu")
+    policy.language_encoder_name = desc.get("language_encoder")  # None: not recorded (use the config's)
     return policy.to(device).eval()
 
 
 def evaluate(cfg: FlipConfig, store: Any, ckpt: str | Path, out_dir: str | None = None) -> dict[str, Any]:
-    """Offline evaluation: masked action MSE on held-out chunks for each DDIM step count of
-    ``eval_steps_sweep`` (and ``inference_steps``), against the mean-action baseline.
+    """Evaluate a policy checkpoint.
 
-    Writes ``out_dir/policy_eval.json`` when ``out_dir`` is given.
+    With a ``store``: offline — masked action MSE on held-out chunks for each DDIM step count of
+    ``eval_steps_sweep`` (and ``inference_steps``), against the mean-action baseline; writes
+    ``out_dir/policy_eval.json``. Without one: closed loop in LIBERO (``cfg.env.suite`` / ``tasks``,
+    ``cfg.eval.episodes_per_task`` episodes from ``cfg.eval.init_state_offset``), planning with the world
+    model whose ``action/ dynamics/ value/`` checkpoints sit in the run directory above the policy's
+    (``runs/tiny`` for ``runs/tiny/policy/ckpt``); see :func:`flip_rl.collectors.closed_loop.evaluate_closed_loop`.
     """
     if store is None:
-        raise InputError("policy evaluation needs --store (held-out chunks come from it)")
+        from flip_rl.collectors.closed_loop import evaluate_closed_loop
+
+        path = _ckpt_path(ckpt)
+        root = path.parent if path.parent.name == "ckpt" else path  # a step_* dir → its ckpt/
+        world_model_dir = root.parent.parent if root.name == "ckpt" else root.parent
+        return evaluate_closed_loop(cfg, path, world_model_dir, out_dir=out_dir)
     store = open_store(cfg, store)
     policy = load_policy(ckpt, device=cfg.device, cfg=cfg.policy)
     batches = _val_batches(cfg, store, cfg.policy.eval_batches, cfg.policy.train.batch_size)
