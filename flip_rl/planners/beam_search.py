@@ -59,7 +59,8 @@ class BeamSearchPlanner(MPCPlannerBase):
 
     Args:
         env: the world-model env (its world model does the work).
-        config: beams B, candidates A, steps H, replace_every, gamma, use_value, seed.
+        config: beams B, candidates A, steps H, replace_every, gamma, use_value, seed, lazy_decode
+            (decode only the frames the value reads for every candidate, the full clip of the kept ones).
     """
 
     def __init__(self, env: FlipWorldModelEnv, config: PlannerConfig | None = None, **overrides) -> None:
@@ -129,14 +130,17 @@ class BeamSearchPlanner(MPCPlannerBase):
             proposals = wm.propose(
                 beams.get(HISTORY_PIXELS), beams.get(QUERY_POINTS), beams.get(LANGUAGE_EMBEDDING), a, gens_a
             )  # (n·B)×A×V×L×K×2
-            nxt = env.step_candidates(beams, proposals, gens_d, score=cfg.use_value)  # [n·B, A]
+            nxt = env.step_candidates(
+                beams, proposals, gens_d, score=cfg.use_value, lazy=cfg.lazy_decode
+            )  # [n·B, A]
             reward = nxt.get(REWARD)[..., 0]  # (n·B)×A
             choice = self._choose(reward, call, t)
             rows = torch.arange(nb, device=dev)
-            beams = nxt[rows, choice].select(*BEAM_KEYS)
+            kept = env.complete_candidates(nxt[rows, choice])  # decodes only the kept clips when lazy
+            beams = kept.select(*BEAM_KEYS)
             returns = returns + cfg.gamma**t * reward[rows, choice]
             flows.append(proposals[rows, choice])
-            clips.append(nxt.get(CLIP_PIXELS)[rows, choice])
+            clips.append(kept.get(CLIP_PIXELS))
             values.append(reward[rows, choice])
             step_trace = {"reward": reward, "choice": choice, "returns": returns.clone()}
             if cfg.use_value and cfg.beams > 1 and (t + 1) % cfg.replace_every == 0:

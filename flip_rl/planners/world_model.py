@@ -113,6 +113,7 @@ class FlipWorldModel(nn.Module):
         )
         self.timings: dict[str, float] = defaultdict(float)  # seconds spent in each module
         self.calls: dict[str, int] = defaultdict(int)
+        self._time_decoder()
         if compile:
             for mod in (action, dynamics, value):
                 _compile_inner(mod)
@@ -141,6 +142,21 @@ class FlipWorldModel(nn.Module):
             torch.cuda.synchronize()
         self.timings[name] += time.perf_counter() - start
         self.calls[name] += 1
+
+    def _time_decoder(self) -> None:
+        """Record the autoencoder's share of the dynamics time under ``timings["decode"]``."""
+        ae = getattr(self.dynamics, "autoencoder", None)
+        decode = getattr(ae, "decode_frames", None)
+        if not callable(decode):
+            return
+
+        def timed_decode(*args, **kwargs):
+            start = time.perf_counter()
+            out = decode(*args, **kwargs)
+            self.timings["decode"] += time.perf_counter() - start
+            return out
+
+        ae.decode_frames = timed_decode
 
     def _autocast(self):
         if self.amp_dtype is None:
@@ -184,6 +200,40 @@ class FlipWorldModel(nn.Module):
                     flows = self.action.generate(td, num_samples, generator=_single(generator))
         return flows.float()
 
+    @property
+    def has_latents(self) -> bool:
+        """Whether the dynamics module exposes latents (sample, then decode only what is needed)."""
+        gen = getattr(self.dynamics, "generator", None)
+        return self._encodes_history and callable(getattr(gen, "sample_latents", None))
+
+    def _dynamics_inputs(self, history, flows, language, generator, history_index) -> tuple:
+        out_rows = flows.shape[0]
+        if history_index is None:
+            if history.shape[0] != out_rows:
+                raise InputError(
+                    f"imagine: history has {history.shape[0]} rows and flows {out_rows}; "
+                    "pass history_index to map flows to histories"
+                )
+            history_index = torch.arange(out_rows, device=flows.device)
+        _check_generators(generator, out_rows, "imagine")
+        height, width = history.shape[-2:]
+        td = TensorDict(
+            {
+                HISTORY_PIXELS: history[history_index],
+                LANGUAGE_EMBEDDING: language[history_index],
+                FLOW_POINTS: flows,
+                FLOW_VISIBLE: visible_from_flow(flows, height, width),
+            },
+            batch_size=[out_rows],
+        )
+        return td, history_index
+
+    def _history_encoding(self, history, language, history_index):
+        base = TensorDict(
+            {HISTORY_PIXELS: history, LANGUAGE_EMBEDDING: language}, batch_size=[history.shape[0]]
+        )
+        return _index_rows(self.dynamics.encode_history(base), history_index)
+
     def imagine(
         self,
         history: torch.Tensor,
@@ -198,60 +248,76 @@ class FlipWorldModel(nn.Module):
         output row; ``history_index`` (R', int64, default ``arange(R)``) maps output rows to history rows,
         so A candidates of one beam share one history encoding (computed once).
         """
-        out_rows = flows.shape[0]
-        if history_index is None:
-            if history.shape[0] != out_rows:
-                raise InputError(
-                    f"imagine: history has {history.shape[0]} rows and flows {out_rows}; "
-                    "pass history_index to map flows to histories"
-                )
-            history_index = torch.arange(out_rows, device=flows.device)
-        _check_generators(generator, out_rows, "imagine")
-        height, width = history.shape[-2:]
-        visible = visible_from_flow(flows, height, width)
+        if self.has_latents:
+            return self.decode(self.imagine_latents(history, flows, language, generator, history_index))
+        td, history_index = self._dynamics_inputs(history, flows, language, generator, history_index)
         with self._timed("dynamics"):
+            kwargs = self._sampler_kwargs()
             if self._encodes_history:
-                base = TensorDict(
-                    {HISTORY_PIXELS: history, LANGUAGE_EMBEDDING: language}, batch_size=[history.shape[0]]
-                )
-                encoding = _index_rows(self.dynamics.encode_history(base), history_index)
-                td = TensorDict(
-                    {
-                        HISTORY_PIXELS: history[history_index],
-                        LANGUAGE_EMBEDDING: language[history_index],
-                        FLOW_POINTS: flows,
-                        FLOW_VISIBLE: visible,
-                    },
-                    batch_size=[out_rows],
-                )
-                if self.sampler == "ddpm":
-                    out = self._sample_ddpm(td, encoding, generator)
-                else:
-                    out = self.dynamics.generate(
-                        td,
-                        self.num_inference_steps,
-                        generator=_as_list(generator),
-                        history_encoding=encoding,
-                        **self._sampler_kwargs(),
-                    )
-            else:
-                td = TensorDict(
-                    {
-                        HISTORY_PIXELS: history[history_index],
-                        LANGUAGE_EMBEDDING: language[history_index],
-                        FLOW_POINTS: flows,
-                        FLOW_VISIBLE: visible,
-                    },
-                    batch_size=[out_rows],
-                )
-                out = self.dynamics.generate(
-                    td, self.num_inference_steps, generator=_as_list(generator), **self._sampler_kwargs()
-                )
+                kwargs["history_encoding"] = self._history_encoding(history, language, history_index)
+            out = self.dynamics.generate(
+                td, self.num_inference_steps, generator=_as_list(generator), **kwargs
+            )
         if isinstance(out, TensorDict):
             out = out.get(PRED_FUTURE_PIXELS)
         elif out is None:
             out = td.get(PRED_FUTURE_PIXELS)
         return _to_uint8(out)
+
+    def imagine_latents(
+        self,
+        history: torch.Tensor,
+        flows: torch.Tensor,
+        language: torch.Tensor,
+        generator: GeneratorArg = None,
+        history_index: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Like :meth:`imagine`, but the latents R'×L×V×C×h×w, not decoded (see :meth:`decode`)."""
+        if not self.has_latents:
+            raise InputError(f"the dynamics module {type(self.dynamics).__name__} does not expose latents")
+        td, history_index = self._dynamics_inputs(history, flows, language, generator, history_index)
+        gen = self.dynamics.generator
+        with self._timed("dynamics"):
+            encoding = self._history_encoding(history, language, history_index)
+            if self.sampler == "ddpm":
+                return self._sample_ddpm(td, encoding, generator)
+            points = visible = None
+            if gen.denoiser.flow is not None:
+                points, visible = gen.check_flow(td.get(FLOW_POINTS), td.get(FLOW_VISIBLE), td.batch_size[0])
+            return gen.sample_latents(
+                encoding,
+                points,
+                visible,
+                td.get(LANGUAGE_EMBEDDING),
+                self.num_inference_steps,
+                _as_list(generator),
+                gen.cfg.guidance_scale,
+                self.sampler,
+            )
+
+    def decode(self, latents: torch.Tensor) -> torch.Tensor:
+        """Latents ...×C×h×w of :meth:`imagine_latents` → uint8 frames ...×3×H×W."""
+        with self._timed("dynamics"):
+            return _to_uint8(self.dynamics.autoencoder.decode_frames(latents))
+
+    def value_frames(self) -> tuple[int, int] | None:
+        """(clip length c, view) of what the value module reads: the last c frames of one view (or None)."""
+        net = getattr(self.value, "network", self.value)
+        c, view = getattr(self.value, "clip_length", None), getattr(net, "view", None)
+        return None if c is None or view is None else (int(c), int(view))
+
+    def score_latents(
+        self, latents: torch.Tensor, language: torch.Tensor, language_index: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Value of latent clips R'×L×V×C×h×w, decoding only the frames the value module reads."""
+        reads = self.value_frames()
+        if reads is None:
+            return self.score(self.decode(latents), language, language_index)
+        c, view = reads
+        part = self.decode(latents[:, -c:, view])  # R'×c×3×H×W
+        frames = part.new_zeros(part.shape[0], part.shape[1], latents.shape[2], *part.shape[2:])
+        frames[:, :, view] = part  # the other views are never read
+        return self.score(frames, language, language_index)
 
     def score(
         self, clip: torch.Tensor, language: torch.Tensor, language_index: torch.Tensor | None = None
@@ -315,9 +381,7 @@ class FlipWorldModel(nn.Module):
         for t in sched.timesteps:
             out = gen._denoise(x, t, hist, lang, view, points, visible, cfg.guidance_scale)
             x = sched.step(out[:, :, :c], t, x, generator=per_view).prev_sample
-        latents = unfold_views(x, views)
-        td.set(PRED_FUTURE_PIXELS, gen.autoencoder.decode_frames(latents))
-        return td
+        return unfold_views(x, views)
 
 
 def _as_list(generator: GeneratorArg):

@@ -27,6 +27,7 @@ from flip_rl.errors import InputError
 from flip_rl.planners.world_model import FlipWorldModel, generators_from_seeds
 
 CLIP_PIXELS = ("clip", "pixels")
+CLIP_LATENTS = ("clip", "latents")
 QUERY_POINTS = ("query", "points")
 SEED = ("planner", "seed")
 REWARD = "reward"
@@ -140,6 +141,7 @@ class FlipWorldModelEnv(ModelBasedEnvBase):
         flows: torch.Tensor,
         generator: torch.Generator | list[torch.Generator] | None = None,
         score: bool = True,
+        lazy: bool = False,
     ) -> TensorDict:
         """Step each of R rows with each of its A candidate flows, in ONE call per module.
 
@@ -148,6 +150,8 @@ class FlipWorldModelEnv(ModelBasedEnvBase):
             flows: R×A×V×L×K×2 candidate flows.
             generator: ``None``, one generator, or R·A generators (row-major) for the dynamics module.
             score: call the value module; ``False`` (FLIP-NV) leaves the reward NaN.
+            lazy: keep the clips as latents (``("clip", "latents")``), decoding only the frames the value
+                reads; :meth:`complete_candidates` decodes the kept ones (needs a latent dynamics module).
 
         Returns:
             the next observations and rewards, a TensorDict of batch R×A (``"reward"`` R×A×1).
@@ -166,26 +170,39 @@ class FlipWorldModelEnv(ModelBasedEnvBase):
         language = tensordict.get(LANGUAGE_EMBEDDING)
         index = torch.arange(rows, device=flows.device).repeat_interleave(cands)
         wm: FlipWorldModel = self.world_model
-        clip = wm.imagine(history, flows.reshape(rows * cands, *expected), language, generator, index)
-        if score:
-            reward = wm.score(clip, language, index)
+        flat_flows = flows.reshape(rows * cands, *expected)
+        lazy = lazy and wm.has_latents
+        nan = torch.full((rows * cands,), float("nan"), device=flows.device)
+        entries = {
+            QUERY_POINTS: tensordict.get(QUERY_POINTS)[index],
+            LANGUAGE_EMBEDDING: language[index],
+            "done": torch.zeros(rows * cands, 1, dtype=torch.bool, device=flows.device),
+            "terminated": torch.zeros(rows * cands, 1, dtype=torch.bool, device=flows.device),
+        }
+        if lazy:
+            latents = wm.imagine_latents(history, flat_flows, language, generator, index)
+            reward = wm.score_latents(latents, language, index) if score else nan
+            entries.update({CLIP_LATENTS: latents, HISTORY_PIXELS: history[index]})
         else:
-            reward = torch.full((rows * cands,), float("nan"), device=clip.device)
-        new_history = torch.cat([history[index], clip], dim=1)[:, -self.history :]
-        out = TensorDict(
-            {
-                HISTORY_PIXELS: new_history,
-                CLIP_PIXELS: clip,
-                QUERY_POINTS: tensordict.get(QUERY_POINTS)[index],
-                LANGUAGE_EMBEDDING: language[index],
-                REWARD: reward[:, None],
-                "done": torch.zeros(rows * cands, 1, dtype=torch.bool, device=flows.device),
-                "terminated": torch.zeros(rows * cands, 1, dtype=torch.bool, device=flows.device),
-            },
-            batch_size=[rows * cands],
-            device=self.device,
-        )
+            clip = wm.imagine(history, flat_flows, language, generator, index)
+            reward = wm.score(clip, language, index) if score else nan
+            new_history = torch.cat([history[index], clip], dim=1)[:, -self.history :]
+            entries.update({CLIP_PIXELS: clip, HISTORY_PIXELS: new_history})
+        entries[REWARD] = reward[:, None]
+        out = TensorDict(entries, batch_size=[rows * cands], device=self.device)
         return out.reshape(rows, cands)
+
+    def complete_candidates(self, chosen: TensorDictBase) -> TensorDictBase:
+        """Decode the clips of lazily stepped candidates (any batch) and append them to their history."""
+        latents = chosen.get(CLIP_LATENTS, None)
+        if latents is None:
+            return chosen
+        batch = chosen.batch_size
+        flat = chosen.reshape(-1)
+        clip = self.world_model.decode(flat.get(CLIP_LATENTS))
+        history = torch.cat([flat.get(HISTORY_PIXELS), clip], dim=1)[:, -self.history :]
+        flat = flat.exclude(CLIP_LATENTS).set(CLIP_PIXELS, clip).set(HISTORY_PIXELS, history)
+        return flat.reshape(batch)
 
     def _shared_generator(self, flows: torch.Tensor) -> list[torch.Generator]:
         seeds = torch.randint(0, 2**62, (flows.shape[0] * flows.shape[1],), generator=self._generator)
