@@ -145,17 +145,18 @@ def main(argv: list[str] | None = None) -> int:
     n = cfg.action.eval_samples
     header = (
         f"| variant | steps | params | train s | ADE moving (px) | LTDR moving | ADE all (px) | "
-        f"best-of-{n} ADE moving (px) | ms / sample |\n|---|---|---|---|---|---|---|---|---|\n"
+        f"best-of-{n} ADE moving (px) | spread of {n} (px) | ms / sample |\n|---|---|---|---|---|---|---|---|---|---|\n"
     )
     lines = [
         f"| {r['variant']} | {r['steps']} | {r['params']:,} | {r['train_s']:.0f} | {r['ade_moving']:.3f} | "
         f"{r['ltdr_moving']:.3f} | {r['ade_all']:.3f} | {r.get('ade_moving_best', float('nan')):.3f} | "
+        f"{r.get('sample_spread_px', float('nan')):.3f} | "
         f"{r['ms_per_sample']:.2f} |"
         for r in rows
     ]
     lines.append(
         f"| static (no motion) | – | – | – | {static['ade_moving']:.3f} | {static['ltdr_moving']:.3f} | "
-        f"{static['ade_all']:.3f} | – | – |"
+        f"{static['ade_all']:.3f} | – | – | – |"
     )
     table = header + "\n".join(lines)
     print("\n" + table)
@@ -168,7 +169,8 @@ def main(argv: list[str] | None = None) -> int:
         f"EMA weights scored on {args.eval_batches} held-out batches ({args.eval_batches * cfg.action.train.batch_size} "
         f"samples, fixed seed), one prior sample each (z ~ N(0, I) / diffusion noise); "
         f"moving = (point, step) pairs whose true step length is >= {cfg.action.moving_threshold_px} px "
-        f"({static['moving_fraction']:.1%} of pairs); best-of-{n} is an oracle choice among {n} samples; "
+        f"({static['moving_fraction']:.1%} of pairs); best-of-{n} is an oracle choice among {n} samples; spread = mean distance of a sample's "
+        f"points from the mean of the {n} samples (how much proposals differ); "
         f"ms / sample = generate() wall time per flow, {n} samples × batch {cfg.action.train.batch_size} "
         f"per call.\n\n{table}\n"
     )

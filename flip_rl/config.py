@@ -132,7 +132,9 @@ class ActionConfig:
     moving_threshold_px: float = 1.0  # a (point, step) is "moving" when its true step length is >= this
     val_batches: int = 4  # held-out batches per validation
     eval_samples: int = 4  # N of the best-of-N metrics
-    train: TrainConfig = _train(steps=400, batch_size=16, lr=3e-4)
+    scale_init_units: float = 0.02  # per-step scale the CVAE head starts at (flow units; ~0.06 px at 64 px)
+    # EMA 0.99: at a few hundred steps, 0.999 would still be mostly the initial weights
+    train: TrainConfig = _train(steps=400, batch_size=16, lr=3e-4, ema_decay=0.99)
 
 
 # The paper's action-module sizes (DESIGN.md), as ActionConfig overrides: load_config("paper",
@@ -331,7 +333,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "patch_size": 8,
             "latent_dim": 64,
             "point_freqs": 8,
-            "train": {"lr": 5e-5, "device": "cuda"},
+            "train": {"lr": 5e-5, "device": "cuda", "ema_decay": 0.999},
         },
         "dynamics": {
             "depth": 8,

@@ -229,6 +229,10 @@ class FlowCVAE(TensorDictModuleBase):
         self.decoder = Transformer(d, cfg.dec_layers, cfg.heads, cfg.mlp_ratio)
         self.is_abs = cfg.variant == "abs"
         self.flow_head = nn.Linear(d, steps * (2 if self.is_abs else 3))
+        if not self.is_abs:  # start near-static: softplus(bias) = scale_init_units
+            with torch.no_grad():
+                bias = self.flow_head.bias.view(steps, 3)
+                bias[:, 0] = torch.log(torch.expm1(torch.tensor(cfg.scale_init_units)))
         self.has_aux = cfg.variant != "noaux"
         if self.has_aux:
             patch_dim = cfg.patch_size**2 * 3 * shapes.history

@@ -89,7 +89,8 @@ def evaluate_module(
 
     Metrics are computed over the concatenation of all batches (not averaged per batch); the visibility
     mask is not applied (tracks are scored where the tracker put them, visible or not). Also returns
-    ``ms_per_sample``, the wall time of :meth:`generate` per generated flow.
+    ``ms_per_sample``, the wall time of :meth:`generate` per generated flow, and (N > 1)
+    ``sample_spread_px``, the mean distance of a sample's points from the mean of the N samples.
     """
     module.eval()
     g = torch.Generator(device=device).manual_seed(seed)
@@ -106,7 +107,9 @@ def evaluate_module(
     pred, gt = torch.cat(preds), torch.cat(gts)
     out = flow_metrics(pred, gt, threshold_px)
     if num_samples > 1:
-        out.update(best_of_n_metrics(torch.cat(samples), gt, threshold_px))
+        every = torch.cat(samples)
+        out.update(best_of_n_metrics(every, gt, threshold_px))
+        out["sample_spread_px"] = float((every - every.mean(1, keepdim=True)).norm(dim=-1).mean())
     out["ms_per_sample"] = 1000.0 * seconds / max(count, 1)
     return out
 

@@ -16,6 +16,7 @@ from flip_rl.modules.action import (
     FlowCVAE,
     make_action_module,
     rebuild_flow,
+    scale_direction_from_points,
 )
 from flip_rl.modules.action_diffusion import flow_to_sample, sample_to_flow
 
@@ -75,8 +76,12 @@ def test_scales_nonnegative_and_directions_unit(variant: str) -> None:
 def test_different_latents_give_different_flows(variant: str) -> None:
     module, td = _module(variant, 1), _batch(1)
     flows = module.generate(td, 4, generator=torch.Generator().manual_seed(0))
-    spread = (flows - flows.mean(dim=1, keepdim=True)).norm(dim=-1).mean(dim=(0, 2, 3, 4))  # per sample
-    assert (spread > 1e-3).all()
+    # the untrained CVAE starts near-static (tiny scales), so compare step directions across samples
+    _, direction = scale_direction_from_points(flows.flatten(0, 1))
+    direction = direction.view(B, 4, *direction.shape[1:])
+    spread = (direction - direction.mean(dim=1, keepdim=True)).norm(dim=-1).mean(dim=(0, 2, 3, 4))
+    assert (spread > 1e-2).all(), spread
+    assert (flows[:, 0] - flows[:, 1]).abs().max() > 1e-4
     again = module.generate(td, 4, generator=torch.Generator().manual_seed(0))
     torch.testing.assert_close(flows, again)
 
