@@ -271,6 +271,7 @@ class PlannerConfig:
     num_inference_steps: int = 10  # sampling steps of the dynamics module while planning
     sampler: str = "ddim"  # ddim | dpmsolver | ddpm (ancestral, as the official FLIP planner, 500 steps)
     seed: int = 0  # base of the per-candidate seeds (batched and loop planners draw identical noise)
+    lazy_decode: bool = True  # decode only the frames the value reads for all candidates, full clips of kept ones
     amp_dtype: str = "none"  # none | bf16 | fp16: autocast of the module calls (bf16 is for GPUs)
     compile: bool = False  # torch.compile the modules' networks
     max_plan_steps: int = 64  # long-horizon eval: cap on planning steps per demo

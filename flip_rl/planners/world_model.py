@@ -111,6 +111,7 @@ class FlipWorldModel(nn.Module):
         self._language_latents = callable(getattr(value, "encode_language", None)) and (
             "language_latent" in inspect.signature(value.score).parameters
         )
+        self.cache_encodings = True  # history latents and language latents once per beam, not per candidate
         self.timings: dict[str, float] = defaultdict(float)  # seconds spent in each module
         self.calls: dict[str, int] = defaultdict(int)
         self._time_decoder()
@@ -229,6 +230,9 @@ class FlipWorldModel(nn.Module):
         return td, history_index
 
     def _history_encoding(self, history, language, history_index):
+        if not self.cache_encodings:  # re-encode the history for every candidate (benchmark baseline)
+            history, language = history[history_index], language[history_index]
+            history_index = torch.arange(history.shape[0], device=history.device)
         base = TensorDict(
             {HISTORY_PIXELS: history, LANGUAGE_EMBEDDING: language}, batch_size=[history.shape[0]]
         )
@@ -328,6 +332,8 @@ class FlipWorldModel(nn.Module):
         then embedded once per row (when the value module offers ``encode_language``).
         """
         with self._timed("value"):
+            if not self.cache_encodings and language_index is not None:
+                language, language_index = language[language_index], None
             if self._language_latents:
                 latent = self.value.encode_language(language)
                 if language_index is not None:
