@@ -1,0 +1,524 @@
+"""FLIP's dynamics module: a flow-conditioned latent video DiT that generates the next L frames.
+
+Network (:class:`VideoDiT`, latent space):
+    tokens   history latents (clean) ++ noisy future latents, h + L frames, each patchified into P tokens;
+             2-D sin-cos position within the frame + 1-D sin-cos position in time.
+    blocks   AdaLN-Zero blocks alternating SPATIAL attention (the P tokens of one frame) and TEMPORAL
+             attention (one location across the h + L frames).
+    c        diffusion timestep + language (+ view) embedding → AdaLN-Zero modulation of every block.
+    flow     one token per query point: an MLP over its L×2 track (Fourier features, displacement) and
+             its L visibilities; attended by CROSS-attention from every frame's tokens in the spatial
+             blocks (variant ``flip``; the temporal blocks have none: it would repeat the K flow tokens
+             for each of the P locations, the most expensive place to put it).
+    output   AdaLN-Zero final layer on the future tokens only: the history is never noised, never
+             denoised and never in the loss.
+
+Variants (``DynamicsConfig.variant``): ``flip`` (ours); ``sc`` (the flow tokens mean-pooled and added to
+the AdaLN conditioning vector, no cross-attention: FLIP's Ours-SC); ``noflow`` (history + language only).
+
+Multi-view: views are folded into the batch (N = B·V). Each view is generated from its own history, its
+own view's flow tokens and a learned view embedding; the module generates ALL views of the sample.
+
+Sampling (:class:`FlowConditionedVideoDiT`): DDIM (or DPM-Solver++) from diffusers at a configurable
+number of steps, batch-first, with optional classifier-free guidance on flow + language (the model is
+trained with them dropped together at ``cond_drop_prob``). ``encode_history`` computes the history
+latents once so a planner can reuse them across its candidates.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import torch
+from diffusers import DDIMScheduler, DPMSolverMultistepScheduler
+from diffusers.utils.torch_utils import randn_tensor
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModule
+from torch import nn
+
+from flip_rl.config import DynamicsConfig
+from flip_rl.data.schema import FLOW_POINTS, FLOW_VISIBLE, HISTORY_PIXELS, LANGUAGE_EMBEDDING
+from flip_rl.errors import InputError
+from flip_rl.modules.autoencoder import LatentAutoencoder
+from flip_rl.modules.blocks import (
+    AdaLNZeroBlock,
+    AdaLNZeroFinalLayer,
+    Mlp,
+    PatchEmbed,
+    fourier_point_features,
+    sincos_embed_1d,
+    sincos_embed_2d,
+    unpatchify,
+)
+
+HISTORY_LATENTS = ("history", "latents")
+FUTURE_LATENTS = ("future", "latents")
+PRED_FUTURE_PIXELS = ("pred_future", "pixels")
+PRED_FUTURE_LATENTS = ("pred_future", "latents")
+VARIANTS = ("flip", "sc", "noflow")
+SAMPLERS = ("ddim", "dpmsolver")
+
+
+def make_sampling_scheduler(cfg: DynamicsConfig, sampler: str | None = None):
+    """A fresh diffusers sampling scheduler (DDIM, eta = 0, or DPM-Solver++) matching the training noise."""
+    sampler = cfg.sampler if sampler is None else sampler
+    common = dict(
+        num_train_timesteps=cfg.num_train_timesteps,
+        beta_schedule=cfg.beta_schedule,
+        prediction_type=cfg.prediction_type,
+        timestep_spacing=cfg.timestep_spacing,
+    )
+    if sampler == "ddim":
+        return DDIMScheduler(clip_sample=False, set_alpha_to_one=True, **common)
+    if sampler == "dpmsolver":
+        return DPMSolverMultistepScheduler(algorithm_type="dpmsolver++", **common)
+    raise InputError(f"dynamics.sampler={sampler!r}; expected one of {SAMPLERS}")
+
+
+def fold_views(x: torch.Tensor, time_dim: bool = True) -> torch.Tensor:
+    """B×T×V×... → (B·V)×T×... (``time_dim``), or B×V×... → (B·V)×... ; row b·V + v is view v of sample b."""
+    if time_dim:
+        x = x.transpose(1, 2)
+    return x.reshape(x.shape[0] * x.shape[1], *x.shape[2:])
+
+
+def unfold_views(x: torch.Tensor, views: int) -> torch.Tensor:
+    """(B·V)×T×... → B×T×V×... (inverse of :func:`fold_views` with a time dim)."""
+    x = x.reshape(x.shape[0] // views, views, *x.shape[1:])
+    return x.transpose(1, 2)
+
+
+class FlowTokenizer(nn.Module):
+    """One token per query point: tracks N×L×K×2 (pixels) + visibility N×L×K → tokens N×K×D.
+
+    Per point the features are, for each of the L steps, Fourier features of its [-1, 1] position, its
+    displacement from the start (× ``displacement_gain``, in [-1, 1] units) and its visibility.
+    """
+
+    def __init__(
+        self, horizon: int, image_size: int, n_freqs: int, dim: int, displacement_gain: float = 10.0
+    ):
+        super().__init__()
+        self.horizon = horizon
+        self.image_size = image_size
+        self.n_freqs = n_freqs
+        self.displacement_gain = displacement_gain
+        in_dim = horizon * (2 + 4 * n_freqs + 2 + 1)
+        self.mlp = Mlp(in_dim, mlp_ratio=dim / in_dim, out_dim=dim)
+
+    def forward(self, points: torch.Tensor, visible: torch.Tensor) -> torch.Tensor:
+        n, length, k, _ = points.shape
+        size = (self.image_size, self.image_size)
+        pos = fourier_point_features(points, size, self.n_freqs)  # N×L×K×F
+        disp = (points - points[:, :1]) * (2.0 / self.image_size) * self.displacement_gain
+        feats = torch.cat([pos, disp, visible.float()[..., None]], dim=-1)  # N×L×K×(F+3)
+        feats = feats.permute(0, 2, 1, 3).reshape(n, k, -1)
+        return self.mlp(feats)
+
+
+class VideoDiT(nn.Module):
+    """The denoiser: noisy future latents N×L×C×h×w + clean history N×h'×C×h×w → N×L×C_out×h×w.
+
+    ``C_out`` is C, or 2C with ``learn_sigma`` (the second half parameterises the variance as in DiT).
+    ``drop_cond`` (N bool) replaces flow and language by learned null conditions (classifier-free guidance).
+    """
+
+    def __init__(
+        self,
+        cfg: DynamicsConfig,
+        latent_shape: tuple[int, int, int],
+        history: int,
+        horizon: int,
+        embedding_dim: int,
+        image_size: int,
+    ):
+        super().__init__()
+        if cfg.variant not in VARIANTS:
+            raise InputError(f"dynamics.variant={cfg.variant!r}; expected one of {VARIANTS}")
+        c, h, w = latent_shape
+        p = cfg.patch_size
+        if h % p or w % p:
+            raise InputError(f"dynamics.patch_size={p} must divide the latent size {h}×{w}")
+        if cfg.depth < 2 or cfg.depth % 2:
+            raise InputError(f"dynamics.depth={cfg.depth}: expected an even number >= 2 (spatial + temporal)")
+        d = cfg.hidden
+        self.variant = cfg.variant
+        self.latent_shape = latent_shape
+        self.history = history
+        self.horizon = horizon
+        self.patch_size = p
+        self.learn_sigma = cfg.learn_sigma
+        self.grid = (h // p, w // p)
+        self.patch = PatchEmbed(c, d, p)
+        self.register_buffer("pos_space", sincos_embed_2d(*self.grid, d), persistent=False)
+        self.register_buffer(
+            "pos_time", sincos_embed_1d(torch.arange(history + horizon), d), persistent=False
+        )
+        self.t_embed = Mlp(d, mlp_ratio=1.0)
+        self.lang_embed = Mlp(embedding_dim, mlp_ratio=d / embedding_dim, out_dim=d)
+        self.null_lang = nn.Parameter(torch.zeros(embedding_dim))
+        self.view_embed = nn.Embedding(cfg.max_views, d)
+        nn.init.normal_(self.view_embed.weight, std=0.02)
+        self.flow = None
+        if cfg.variant != "noflow":
+            self.flow = FlowTokenizer(horizon, image_size, cfg.point_freqs, d)
+        if cfg.variant == "flip":
+            self.null_flow = nn.Parameter(torch.randn(1, 1, d) * 0.02)  # always attendable (CFG, no points)
+        elif cfg.variant == "sc":
+            self.null_flow = nn.Parameter(torch.zeros(d))
+            self.flow_to_cond = nn.Linear(d, d)
+        cross = cfg.variant == "flip"  # in the spatial blocks (even index): each frame reads the flow tokens
+        self.blocks = nn.ModuleList(
+            [
+                AdaLNZeroBlock(
+                    d, cfg.heads, d, cfg.mlp_ratio, cross_attention=cross and i % 2 == 0, context_dim=d
+                )
+                for i in range(cfg.depth)
+            ]
+        )
+        self.out_channels = c * (2 if cfg.learn_sigma else 1)
+        self.final = AdaLNZeroFinalLayer(d, d, p * p * self.out_channels)
+
+    def condition(
+        self,
+        timesteps: torch.Tensor,
+        language: torch.Tensor,
+        view: torch.Tensor,
+        points: torch.Tensor | None,
+        visible: torch.Tensor | None,
+        drop_cond: torch.Tensor | None,
+    ) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor | None]:
+        """Conditioning vector c (N×D), cross-attention context (N×(K+1)×D) and its mask (N×(K+1))."""
+        n = timesteps.shape[0]
+        drop = torch.zeros(n, dtype=torch.bool, device=timesteps.device) if drop_cond is None else drop_cond
+        lang = torch.where(drop[:, None], self.null_lang.to(language.dtype), language)
+        c = self.t_embed(sincos_embed_1d(timesteps, self.pos_time.shape[-1])) + self.lang_embed(lang)
+        c = c + self.view_embed(view)
+        context = mask = None
+        if self.flow is not None:
+            if points is None or visible is None:
+                raise InputError(f"dynamics variant {self.variant!r} needs flow points and visibility")
+            tokens = self.flow(points, visible)  # N×K×D
+            if self.variant == "flip":
+                context = torch.cat([self.null_flow.expand(n, 1, -1), tokens], dim=1)
+                mask = torch.ones(context.shape[:2], dtype=torch.bool, device=context.device)
+                mask[:, 1:] = ~drop[:, None]
+            else:
+                pooled = torch.where(drop[:, None], self.null_flow, tokens.mean(dim=1))
+                c = c + self.flow_to_cond(pooled)
+        return c, context, mask
+
+    def forward(
+        self,
+        noisy: torch.Tensor,
+        history: torch.Tensor,
+        timesteps: torch.Tensor,
+        language: torch.Tensor,
+        view: torch.Tensor,
+        points: torch.Tensor | None = None,
+        visible: torch.Tensor | None = None,
+        drop_cond: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        n, length = noisy.shape[:2]
+        h = history.shape[1]
+        if h != self.history or length != self.horizon:
+            raise InputError(
+                f"VideoDiT: got {h} history and {length} future frames; built for {self.history} and {self.horizon}"
+            )
+        c, context, mask = self.condition(timesteps, language, view, points, visible, drop_cond)
+        frames = torch.cat([history.to(noisy.dtype), noisy], dim=1)  # N×T×C×h×w
+        t_total = h + length
+        x = self.patch(frames.flatten(0, 1))  # (N·T)×P×D
+        p_tokens, d = x.shape[1:]
+        x = x.view(n, t_total, p_tokens, d) + self.pos_space[None, None] + self.pos_time[None, :, None]
+        for i, block in enumerate(self.blocks):
+            if i % 2 == 0:  # spatial: the tokens of one frame
+                xs = x.reshape(n * t_total, p_tokens, d)
+                ctx = None if context is None else context.repeat_interleave(t_total, dim=0)
+                cm = None if mask is None else mask.repeat_interleave(t_total, dim=0)
+                xs = block(xs, c.repeat_interleave(t_total, dim=0), ctx, cm)
+                x = xs.view(n, t_total, p_tokens, d)
+            else:  # temporal: one location across frames
+                xt = x.transpose(1, 2).reshape(n * p_tokens, t_total, d)
+                xt = block(xt, c.repeat_interleave(p_tokens, dim=0))
+                x = xt.view(n, p_tokens, t_total, d).transpose(1, 2)
+        future = x[:, h:].reshape(n, length * p_tokens, d)
+        out = self.final(future, c).reshape(n * length, p_tokens, -1)
+        _, lh, lw = self.latent_shape
+        out = unpatchify(out, self.patch_size, self.out_channels, lh, lw)
+        return out.view(n, length, self.out_channels, lh, lw)
+
+
+class VideoGenerator(nn.Module):
+    """Autoencoder + denoiser + sampler; the module inside :class:`FlowConditionedVideoDiT`.
+
+    ``forward(history_pixels, points, visible, language)`` → (future pixels B×L×V×3×H×W uint8,
+    future latents B×L×V×C×h×w), with the config's default number of steps and guidance.
+    """
+
+    def __init__(
+        self,
+        cfg: DynamicsConfig,
+        autoencoder: LatentAutoencoder,
+        *,
+        image_size: int,
+        views: int,
+        history: int,
+        horizon: int,
+        embedding_dim: int,
+    ):
+        super().__init__()
+        if views > cfg.max_views:
+            raise InputError(f"{views} views but dynamics.max_views={cfg.max_views}")
+        self.cfg = cfg
+        self.image_size = image_size
+        self.views = views
+        self.history = history
+        self.horizon = horizon
+        self.embedding_dim = embedding_dim
+        self.autoencoder = autoencoder
+        self.autoencoder.requires_grad_(False)
+        self.latent_shape = autoencoder.latent_shape(image_size)
+        self.denoiser = VideoDiT(cfg, self.latent_shape, history, horizon, embedding_dim, image_size)
+
+    def train(self, mode: bool = True) -> VideoGenerator:
+        super().train(mode)
+        self.autoencoder.eval()  # frozen
+        return self
+
+    # -- input checks --------------------------------------------------------------------------------
+    def check_history(self, pixels: torch.Tensor) -> None:
+        s = self.image_size
+        if pixels.dim() != 6 or tuple(pixels.shape[1:]) != (self.history, self.views, 3, s, s):
+            raise InputError(
+                f"{HISTORY_PIXELS}: expected B×{self.history}×{self.views}×3×{s}×{s} uint8, "
+                f"got {tuple(pixels.shape)}"
+            )
+
+    def check_flow(
+        self, points: torch.Tensor, visible: torch.Tensor, batch: int
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """Validate B×V×L'×K×2 tracks (L' >= L) and return the first L steps."""
+        if (
+            points.dim() != 5
+            or points.shape[0] != batch
+            or points.shape[1] != self.views
+            or points.shape[-1] != 2
+        ):
+            raise InputError(
+                f"{FLOW_POINTS}: expected {batch}×{self.views}×L×K×2 (L >= {self.horizon}), got {tuple(points.shape)}"
+            )
+        if points.shape[2] < self.horizon:
+            raise InputError(
+                f"{FLOW_POINTS}: {points.shape[2]} flow steps, the model generates {self.horizon}"
+            )
+        if visible.shape != points.shape[:-1]:
+            raise InputError(
+                f"{FLOW_VISIBLE}: expected shape {tuple(points.shape[:-1])}, got {tuple(visible.shape)}"
+            )
+        return points[:, :, : self.horizon].float(), visible[:, :, : self.horizon]
+
+    # -- encoding ----------------------------------------------------------------------------------
+    def encode_history(self, history_pixels: torch.Tensor) -> torch.Tensor:
+        """History frames B×h×V×3×H×W uint8 → latents B×h×V×C×h'×w' (no grad)."""
+        self.check_history(history_pixels)
+        return self.autoencoder.encode_frames(history_pixels)
+
+    def view_index(self, batch: int, device: torch.device) -> torch.Tensor:
+        return torch.arange(self.views, device=device).repeat(batch)
+
+    # -- sampling ----------------------------------------------------------------------------------
+    def _denoise(self, x, t, hist, lang, view, points, visible, guidance_scale: float) -> torch.Tensor:
+        n = x.shape[0]
+        ts = torch.full((n,), int(t), device=x.device, dtype=torch.long)
+        if guidance_scale == 1.0:
+            out = self.denoiser(x, hist, ts, lang, view, points, visible)
+        else:
+            both = lambda z: None if z is None else torch.cat([z, z])  # noqa: E731
+            drop = torch.cat([torch.zeros(n, dtype=torch.bool), torch.ones(n, dtype=torch.bool)]).to(x.device)
+            out = self.denoiser(
+                both(x), both(hist), both(ts), both(lang), both(view), both(points), both(visible), drop
+            )
+            cond, uncond = out.chunk(2)
+            out = uncond + guidance_scale * (cond - uncond)
+        return out[:, :, : self.latent_shape[0]]
+
+    @torch.no_grad()
+    def sample_latents(
+        self,
+        history_latents: torch.Tensor,
+        points: torch.Tensor,
+        visible: torch.Tensor,
+        language: torch.Tensor,
+        num_inference_steps: int,
+        generator: torch.Generator | list[torch.Generator] | None = None,
+        guidance_scale: float = 1.0,
+        sampler: str | None = None,
+    ) -> torch.Tensor:
+        """Generate future latents B×L×V×C×h×w from history latents B×h×V×C×h×w and B×V×L×K×2 flows."""
+        if num_inference_steps < 1:
+            raise InputError(f"num_inference_steps={num_inference_steps}: expected >= 1")
+        b = history_latents.shape[0]
+        device = history_latents.device
+        c, lh, lw = self.latent_shape
+        hist = fold_views(history_latents)
+        lang = language.float().repeat_interleave(self.views, dim=0)
+        view = self.view_index(b, device)
+        pts = None if points is None else fold_views(points, time_dim=False)
+        vis = None if visible is None else fold_views(visible, time_dim=False)
+        scheduler = make_sampling_scheduler(self.cfg, sampler)
+        scheduler.set_timesteps(num_inference_steps, device=device)
+        noise = randn_tensor((b, self.views, self.horizon, c, lh, lw), generator=generator, device=device)
+        x = noise.reshape(b * self.views, self.horizon, c, lh, lw) * scheduler.init_noise_sigma
+        for t in scheduler.timesteps:
+            model_in = scheduler.scale_model_input(x, t)
+            out = self._denoise(model_in, t, hist, lang, view, pts, vis, guidance_scale)
+            x = scheduler.step(out, t, x).prev_sample
+        return unfold_views(x, self.views)
+
+    def forward(
+        self,
+        history_pixels: torch.Tensor,
+        points: torch.Tensor,
+        visible: torch.Tensor,
+        language: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        self.check_history(history_pixels)
+        points, visible = self.check_flow(points, visible, history_pixels.shape[0])
+        latents = self.sample_latents(
+            self.encode_history(history_pixels),
+            points,
+            visible,
+            language,
+            self.cfg.num_inference_steps,
+            guidance_scale=self.cfg.guidance_scale,
+        )
+        return self.autoencoder.decode_frames(latents), latents
+
+
+class FlowConditionedVideoDiT(TensorDictModule):
+    """FLIP's dynamics module as a TensorDictModule.
+
+    in_keys:  ("history","pixels") B×h×V×3×H×W uint8, ("flow","points") B×V×L×K×2 (pixels),
+              ("flow","visible") B×V×L×K bool, "language_embedding" B×E.
+    out_keys: ("pred_future","pixels") B×L×V×3×H×W uint8 (frames t+1 .. t+L),
+              ("pred_future","latents") B×L×V×C×h×w (the scaled latents they decode from).
+
+    Calling it samples with ``cfg.num_inference_steps``; :meth:`generate` takes the number of steps, a
+    generator (or one per row) and a guidance scale, and reuses ``history_encoding`` (from
+    :meth:`encode_history`) or a ``("history","latents")`` entry when given.
+    """
+
+    def __init__(
+        self,
+        cfg: DynamicsConfig,
+        autoencoder: LatentAutoencoder,
+        *,
+        image_size: int,
+        views: int,
+        history: int,
+        horizon: int,
+        embedding_dim: int,
+    ):
+        generator = VideoGenerator(
+            cfg,
+            autoencoder,
+            image_size=image_size,
+            views=views,
+            history=history,
+            horizon=horizon,
+            embedding_dim=embedding_dim,
+        )
+        super().__init__(
+            generator,
+            in_keys=[HISTORY_PIXELS, FLOW_POINTS, FLOW_VISIBLE, LANGUAGE_EMBEDDING],
+            out_keys=[PRED_FUTURE_PIXELS, PRED_FUTURE_LATENTS],
+        )
+
+    @property
+    def generator(self) -> VideoGenerator:
+        return self.module
+
+    @property
+    def denoiser(self) -> VideoDiT:
+        return self.module.denoiser
+
+    @property
+    def autoencoder(self) -> LatentAutoencoder:
+        return self.module.autoencoder
+
+    def shape_config(self) -> dict[str, Any]:
+        """The data shapes the module was built for (saved with checkpoints)."""
+        g = self.module
+        return {
+            "image_size": g.image_size,
+            "views": g.views,
+            "history": g.history,
+            "horizon": g.horizon,
+            "embedding_dim": g.embedding_dim,
+        }
+
+    def encode_history(self, td: TensorDictBase) -> torch.Tensor:
+        """History latents B×h×V×C×h'×w' of ``td["history","pixels"]``; reuse them across candidates."""
+        return self.module.encode_history(td.get(HISTORY_PIXELS))
+
+    @torch.no_grad()
+    def generate(
+        self,
+        td: TensorDictBase,
+        num_inference_steps: int | None = None,
+        generator: torch.Generator | list[torch.Generator] | None = None,
+        guidance_scale: float | None = None,
+        history_encoding: torch.Tensor | None = None,
+        sampler: str | None = None,
+    ) -> TensorDictBase:
+        """Sample the next L frames for every row of ``td`` (one batched call); writes and returns ``td``.
+
+        ``history_encoding``: latents from :meth:`encode_history` with one row per row of ``td`` (index
+        them for candidates), or None to use ``td["history","latents"]`` or to encode the history pixels.
+        """
+        g = self.module
+        steps = g.cfg.num_inference_steps if num_inference_steps is None else int(num_inference_steps)
+        scale = g.cfg.guidance_scale if guidance_scale is None else float(guidance_scale)
+        b = td.batch_size[0]
+        if history_encoding is None:
+            history_encoding = td.get(HISTORY_LATENTS, None)
+        if history_encoding is None:
+            history_encoding = g.encode_history(td.get(HISTORY_PIXELS))
+        c, lh, lw = g.latent_shape
+        if history_encoding.shape != (b, g.history, g.views, c, lh, lw):
+            raise InputError(
+                f"history_encoding: expected {(b, g.history, g.views, c, lh, lw)}, got {tuple(history_encoding.shape)}"
+            )
+        points = visible = None
+        if g.denoiser.flow is not None:
+            points, visible = g.check_flow(td.get(FLOW_POINTS), td.get(FLOW_VISIBLE), b)
+        language = td.get(LANGUAGE_EMBEDDING)
+        if language.shape != (b, g.embedding_dim):
+            raise InputError(
+                f"{LANGUAGE_EMBEDDING}: expected {b}×{g.embedding_dim}, got {tuple(language.shape)}"
+            )
+        latents = g.sample_latents(
+            history_encoding, points, visible, language, steps, generator, scale, sampler
+        )
+        td.set(PRED_FUTURE_LATENTS, latents)
+        td.set(PRED_FUTURE_PIXELS, g.autoencoder.decode_frames(latents))
+        return td
+
+    def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:
+        return self.generate(tensordict)
+
+
+def build_dynamics_module(
+    cfg: DynamicsConfig, autoencoder: LatentAutoencoder, shapes: dict[str, int]
+) -> FlowConditionedVideoDiT:
+    """Build the module from the config and the data shapes (see :meth:`FlowConditionedVideoDiT.shape_config`)."""
+    return FlowConditionedVideoDiT(
+        cfg,
+        autoencoder,
+        image_size=int(shapes["image_size"]),
+        views=int(shapes["views"]),
+        history=int(shapes["history"]),
+        horizon=int(shapes["horizon"]),
+        embedding_dim=int(shapes["embedding_dim"]),
+    )

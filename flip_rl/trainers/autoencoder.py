@@ -1,0 +1,150 @@
+"""Training of the latent autoencoder on the clip store's frames (``flip-rl train autoencoder``).
+
+``kl``: trains the small AutoencoderKL (MSE + β·KL) with :class:`flip_rl.trainers.Trainer`, then
+estimates the latent shift/scale (unit variance) on training frames and saves them in the checkpoint.
+``pretrained`` / ``pixel``: nothing to train; only the shift/scale are estimated and a checkpoint written
+(so the dynamics module always starts from ``<run_dir>/ckpt``).
+
+Checkpoint config: ``{"autoencoder": <section without train>, "image_size": H, "architecture": <diffusers
+AutoencoderKL config dict>}``; :func:`load_autoencoder` rebuilds from it and loads the EMA weights.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+from typing import Any
+
+import torch
+from tensordict import TensorDict
+
+from flip_rl.config import AutoencoderConfig, FlipConfig, config_from_dict
+from flip_rl.data.schema import FUTURE_PIXELS, HISTORY_PIXELS
+from flip_rl.errors import InputError
+from flip_rl.metrics.video import psnr
+from flip_rl.modules.autoencoder import LatentAutoencoder, to_uint8
+from flip_rl.objectives.autoencoder import FRAMES, AutoencoderLoss
+from flip_rl.trainers.checkpoint import CheckpointError, CheckpointManager, load_checkpoint, read_meta
+from flip_rl.trainers.trainer import Trainer
+
+
+def open_store(store: Any, cfg: FlipConfig) -> Any:
+    """A ClipStore from a path (opened for this config's history / flow horizon), or the store as given."""
+    if isinstance(store, str | Path):
+        from flip_rl.data.store import ClipStore
+
+        path = Path(store)
+        if not path.exists():
+            raise InputError(f"--store {path}: no such clip store")
+        return ClipStore.open(
+            path,
+            history=cfg.data.history,
+            future=cfg.annotate.horizon,
+            action_horizon=cfg.policy.action_horizon,
+        )
+    return store
+
+
+def image_size_of(store: Any) -> int:
+    size = store.meta["image_size"]
+    if isinstance(size, list | tuple):
+        if size[0] != size[-1]:
+            raise InputError(f"clip store image_size={size}: the dynamics module needs square frames")
+        size = size[0]
+    return int(size)
+
+
+def sample_frames(
+    store: Any, n: int, split: str = "train", generator: torch.Generator | None = None
+) -> torch.Tensor:
+    """``n`` random frames N×3×H×W uint8 drawn from the history and future frames of sampled clips."""
+    clips = store.sample(max(1, (n + 3) // 4), split=split, generator=generator)
+    frames = torch.cat([clips.get(HISTORY_PIXELS), clips.get(FUTURE_PIXELS)], dim=1).flatten(0, 2)
+    idx = torch.randperm(frames.shape[0], generator=generator)[:n]
+    if idx.numel() < n:
+        idx = idx.repeat((n + idx.numel() - 1) // idx.numel())[:n]
+    return frames[idx]
+
+
+def checkpoint_config(ae: LatentAutoencoder, cfg: AutoencoderConfig) -> dict[str, Any]:
+    section = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "train"}
+    return {"autoencoder": section, "image_size": ae.image_size, "architecture": ae.architecture}
+
+
+def train(cfg: FlipConfig, store: Any, run_dir: str | Path, progress: bool = True) -> dict[str, Any]:
+    """Train (``kl``) or prepare (``pretrained``/``pixel``) the autoencoder; checkpoint in ``run_dir/ckpt``.
+
+    Returns a summary: steps, seconds, the latent shift/scale, and the reconstruction PSNR (dB, uint8
+    frames) of held-out frames (``val_psnr``).
+    """
+    store = open_store(store, cfg)
+    acfg = cfg.autoencoder
+    ae = LatentAutoencoder(acfg, image_size_of(store))
+    run_dir = Path(run_dir)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    summary: dict[str, Any] = {"name": "autoencoder", "kind": acfg.kind}
+
+    def validate(model: LatentAutoencoder) -> dict[str, float]:
+        vgen = torch.Generator().manual_seed(cfg.seed + 1)
+        frames = torch.cat(
+            [sample_frames(store, acfg.train.batch_size, "val", vgen) for _ in range(acfg.val_batches)]
+        )
+        with torch.no_grad():
+            recon = torch.cat([to_uint8(model.decode(model.encode(f))) for f in frames.split(64)])
+        return {"psnr": float(psnr(recon[:, None], frames[:, None]).mean())}
+
+    if acfg.kind == "kl":
+        loss = AutoencoderLoss(ae, acfg.kl_weight)
+        trainer = Trainer(
+            "autoencoder",
+            ae,
+            loss,
+            lambda n: TensorDict({FRAMES: sample_frames(store, n, "train", gen)}, batch_size=[n]),
+            acfg.train,
+            run_dir,
+            config=checkpoint_config(ae, acfg),
+            validate=validate,
+            progress=progress,
+        )
+        result = trainer.train()
+        summary.update({k: result[k] for k in ("steps", "seconds", "first_loss", "last_loss")})
+        model = trainer.ema.module
+        model.eval()
+        shift, scale = model.fit_scale(
+            sample_frames(store, acfg.train.batch_size, "train", gen) for _ in range(acfg.scale_batches)
+        )
+        ae.shift.fill_(shift)
+        ae.scale.fill_(scale)
+        trainer.save()
+        summary["val_psnr"] = result["val"].get("psnr")
+    else:
+        ae.eval()
+        shift, scale = ae.fit_scale(
+            sample_frames(store, acfg.train.batch_size, "train", gen) for _ in range(acfg.scale_batches)
+        )
+        CheckpointManager(run_dir / "ckpt", config=checkpoint_config(ae, acfg)).save(
+            0, {"model": ae, "ema": ae}, extra={"name": "autoencoder"}
+        )
+        summary["val_psnr"] = validate(ae)["psnr"]
+    summary.update({"shift": shift, "scale": scale, "ckpt": str(run_dir / "ckpt")})
+    return summary
+
+
+def _resolve_ckpt(path: str | Path) -> Path:
+    path = Path(path)
+    if (path / "ckpt").is_dir() and not (path / "latest").exists():
+        path = path / "ckpt"
+    return path
+
+
+def load_autoencoder(ckpt: str | Path, device: str | torch.device = "cpu") -> LatentAutoencoder:
+    """Rebuild the autoencoder from a checkpoint (a run dir, its ``ckpt`` dir, or a step dir); EMA weights."""
+    path = _resolve_ckpt(ckpt)
+    meta = read_meta(path)
+    conf = meta.get("config", {})
+    if "architecture" not in conf or "autoencoder" not in conf:
+        raise CheckpointError(f"{path}: not an autoencoder checkpoint (config keys {sorted(conf)})")
+    acfg = config_from_dict(AutoencoderConfig, conf["autoencoder"])
+    ae = LatentAutoencoder(acfg, int(conf["image_size"]), architecture=conf["architecture"] or None)
+    load_checkpoint(path, {"ema": ae}, map_location="cpu")
+    return ae.to(device).eval()

@@ -1,0 +1,367 @@
+"""Training and evaluation of the dynamics module (``flip-rl train dynamics`` / ``flip-rl eval dynamics``).
+
+train: the autoencoder comes from ``dynamics.autoencoder_ckpt`` (default ``<run_dir>/../autoencoder``,
+trained there first when missing); with ``dynamics.cache_latents`` every frame of the store's training
+episodes is encoded once and clips are cut from the cached latents (:class:`LatentClipCache`, same
+layout and padding as the store's samples), otherwise each sampled batch is encoded. The checkpoint
+(``run_dir/ckpt``) holds the DiT and its autoencoder, and its config (dynamics + autoencoder sections,
+autoencoder architecture, data shapes), so :func:`load_dynamics_module` needs nothing else.
+
+evaluate: held-out clips (``split="val"``) generated from their history with their ground-truth flows;
+PSNR / SSIM (pixels) and latent L2, per clip and averaged, next to the autoencoder's own reconstruction
+(the ceiling) and the copy-the-last-frame baseline; writes ``samples.png`` / ``samples.mp4`` (history |
+generated | ground truth) and ``metrics.json`` to ``out_dir``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import torch
+from tensordict import TensorDict, TensorDictBase
+from tqdm.auto import tqdm
+
+from flip_rl.config import AutoencoderConfig, DynamicsConfig, FlipConfig, config_from_dict
+from flip_rl.data.schema import (
+    FLOW_POINTS,
+    FLOW_VISIBLE,
+    FUTURE_PIXELS,
+    HISTORY_PIXELS,
+    LANGUAGE_EMBEDDING,
+    PIXELS,
+    TASK_INDEX,
+)
+from flip_rl.errors import InputError
+from flip_rl.io import atomic_path, write_text_atomic
+from flip_rl.metrics.video import video_metrics
+from flip_rl.modules.autoencoder import LatentAutoencoder
+from flip_rl.modules.dynamics import (
+    FUTURE_LATENTS,
+    HISTORY_LATENTS,
+    PRED_FUTURE_LATENTS,
+    PRED_FUTURE_PIXELS,
+    FlowConditionedVideoDiT,
+    build_dynamics_module,
+)
+from flip_rl.objectives.dynamics import DynamicsLoss
+from flip_rl.trainers import autoencoder as ae_trainer
+from flip_rl.trainers.checkpoint import CheckpointError, load_checkpoint, read_meta
+from flip_rl.trainers.trainer import Trainer
+
+
+class LatentClipCache:
+    """Every frame of a split's episodes encoded once; samples clips in the model-sample layout, as latents.
+
+    A sample at step t of an episode: history latents of frames t-h+1 .. t (frame 0 repeated before the
+    start), future latents of t+1 .. t+L (the last frame repeated after the end), the flow of frame t,
+    and the task's language embedding.
+    """
+
+    def __init__(
+        self,
+        store: Any,
+        autoencoder: LatentAutoencoder,
+        split: str,
+        history: int,
+        horizon: int,
+        progress: bool = True,
+    ):
+        eids = list(store.episode_ids(split))
+        if not eids:
+            raise InputError(f"clip store has no {split!r} episodes")
+        lat, pts, vis, task, hist_idx, fut_idx = [], [], [], [], [], []
+        offset = 0
+        for eid in tqdm(eids, desc=f"encode {split} frames", disable=not progress):
+            ep = store.episode(eid)
+            t_len = ep.batch_size[0]
+            lat.append(autoencoder.encode_frames(ep.get(PIXELS)))
+            pts.append(ep.get(FLOW_POINTS)[:, :, :horizon].float())
+            vis.append(ep.get(FLOW_VISIBLE)[:, :, :horizon])
+            task.append(ep.get(TASK_INDEX).reshape(t_len))
+            steps = torch.arange(t_len)
+            hist_idx.append((steps[:, None] + torch.arange(-history + 1, 1)).clamp(0, t_len - 1) + offset)
+            fut_idx.append((steps[:, None] + torch.arange(1, horizon + 1)).clamp(0, t_len - 1) + offset)
+            offset += t_len
+        self.latents = torch.cat(lat)  # N_frames×V×C×h×w
+        self.points, self.visible = torch.cat(pts), torch.cat(vis)
+        self.task = torch.cat(task)
+        self.history_index, self.future_index = torch.cat(hist_idx), torch.cat(fut_idx)
+        self.language_table = torch.as_tensor(store.language_table).float()
+
+    def __len__(self) -> int:
+        return self.latents.shape[0]
+
+    def sample(self, batch_size: int, generator: torch.Generator | None = None) -> TensorDict:
+        i = torch.randint(len(self), (batch_size,), generator=generator)
+        return TensorDict(
+            {
+                HISTORY_LATENTS: self.latents[self.history_index[i]],
+                FUTURE_LATENTS: self.latents[self.future_index[i]],
+                FLOW_POINTS: self.points[i],
+                FLOW_VISIBLE: self.visible[i],
+                LANGUAGE_EMBEDDING: self.language_table[self.task[i]],
+            },
+            batch_size=[batch_size],
+        )
+
+
+def data_shapes(cfg: FlipConfig, store: Any) -> dict[str, int]:
+    """The shapes the dynamics module is built for, from the store's meta and the config."""
+    meta = store.meta
+    views = meta["views"]
+    return {
+        "image_size": ae_trainer.image_size_of(store),
+        "views": len(views) if isinstance(views, list | tuple) else int(views),
+        "history": cfg.data.history,
+        "horizon": int(meta.get("horizon", cfg.annotate.horizon)),
+        "embedding_dim": int(meta.get("embedding_dim", torch.as_tensor(store.language_table).shape[-1])),
+    }
+
+
+def _section(cfg: Any) -> dict[str, Any]:
+    return {k: v for k, v in dataclasses.asdict(cfg).items() if k != "train"}
+
+
+def checkpoint_config(
+    module: FlowConditionedVideoDiT, cfg: DynamicsConfig, acfg: AutoencoderConfig
+) -> dict[str, Any]:
+    ae = module.autoencoder
+    return {
+        "dynamics": _section(cfg),
+        "autoencoder": _section(acfg),
+        "autoencoder_architecture": ae.architecture,
+        "shapes": module.shape_config(),
+    }
+
+
+def autoencoder_for(cfg: FlipConfig, store: Any, run_dir: Path, progress: bool = True) -> LatentAutoencoder:
+    """The dynamics module's autoencoder: loaded from its checkpoint, trained there first if missing."""
+    path = (
+        Path(cfg.dynamics.autoencoder_ckpt)
+        if cfg.dynamics.autoencoder_ckpt
+        else run_dir.parent / "autoencoder"
+    )
+    ckpt = ae_trainer._resolve_ckpt(path)
+    if not (ckpt / "latest").exists() and not (ckpt / "meta.json").exists():
+        if cfg.dynamics.autoencoder_ckpt:
+            raise InputError(
+                f"dynamics.autoencoder_ckpt={cfg.dynamics.autoencoder_ckpt!r}: no checkpoint there"
+            )
+        print(f"[dynamics] no autoencoder checkpoint at {ckpt}: training one there first")
+        ae_trainer.train(cfg, store, path, progress=progress)
+        ckpt = path / "ckpt"
+    ae = ae_trainer.load_autoencoder(ckpt)
+    if ae.kind != cfg.autoencoder.kind:
+        raise InputError(f"{ckpt}: autoencoder kind {ae.kind!r}, config says {cfg.autoencoder.kind!r}")
+    return ae
+
+
+def train(
+    cfg: FlipConfig, store: Any, run_dir: str | Path, progress: bool = True, resume: bool = True
+) -> dict[str, Any]:
+    """Train the dynamics module; checkpoints in ``run_dir/ckpt``. Returns the trainer's summary + val metrics."""
+    store = ae_trainer.open_store(store, cfg)
+    run_dir = Path(run_dir)
+    dcfg = cfg.dynamics
+    shapes = data_shapes(cfg, store)
+    ae = autoencoder_for(cfg, store, run_dir, progress)
+    torch.manual_seed(cfg.seed)
+    module = build_dynamics_module(dcfg, ae, shapes)
+    loss = DynamicsLoss(module, dcfg)
+    gen = torch.Generator().manual_seed(cfg.seed)
+    if dcfg.cache_latents:
+        cache = LatentClipCache(store, ae, "train", shapes["history"], shapes["horizon"], progress)
+
+        def sample_batch(n: int) -> TensorDictBase:
+            return cache.sample(n, gen)
+    else:
+
+        def sample_batch(n: int) -> TensorDictBase:
+            return store.sample(n, split="train", generator=gen)
+
+    val_batch = store.sample(
+        min(dcfg.eval_batch, dcfg.eval_clips),
+        split="val",
+        generator=torch.Generator().manual_seed(cfg.seed + 1),
+    )
+
+    def validate(model: FlowConditionedVideoDiT) -> dict[str, float]:
+        res = generate_and_score(model, val_batch, dcfg.num_inference_steps, seed=cfg.seed)
+        return {k: v for k, v in res.items() if isinstance(v, float)}
+
+    trainer = Trainer(
+        "dynamics",
+        module,
+        loss,
+        sample_batch,
+        dcfg.train,
+        run_dir,
+        config=checkpoint_config(module, dcfg, cfg.autoencoder),
+        validate=validate,
+        progress=progress,
+    )
+    summary = trainer.train(resume=resume)
+    summary["ckpt"] = str(run_dir / "ckpt")
+    summary["variant"] = dcfg.variant
+    return summary
+
+
+def load_dynamics_module(ckpt_dir: str | Path, device: str | torch.device = "cpu") -> FlowConditionedVideoDiT:
+    """Rebuild the dynamics module (and its autoencoder) from a checkpoint's config; loads the EMA weights."""
+    path = ae_trainer._resolve_ckpt(ckpt_dir)
+    meta = read_meta(path)
+    conf = meta.get("config", {})
+    if not {"dynamics", "autoencoder", "shapes"} <= set(conf):
+        raise CheckpointError(f"{path}: not a dynamics checkpoint (config keys {sorted(conf)})")
+    dcfg = config_from_dict(DynamicsConfig, conf["dynamics"])
+    acfg = config_from_dict(AutoencoderConfig, conf["autoencoder"])
+    ae = LatentAutoencoder(
+        acfg, int(conf["shapes"]["image_size"]), architecture=conf["autoencoder_architecture"] or None
+    )
+    module = build_dynamics_module(dcfg, ae, conf["shapes"])
+    load_checkpoint(path, {"ema": module}, map_location="cpu")
+    return module.to(device).eval()
+
+
+@torch.no_grad()
+def generate_and_score(
+    module: FlowConditionedVideoDiT,
+    batch: TensorDictBase,
+    num_inference_steps: int,
+    seed: int = 0,
+    guidance_scale: float = 1.0,
+    chunk: int = 8,
+    sampler: str | None = None,
+) -> dict[str, Any]:
+    """Generate the clips of ``batch`` (ground-truth flows) and score them against its future frames.
+
+    Returns per-clip tensors and means: ``psnr``, ``ssim``, ``latent_l2`` of the generated clips;
+    ``ae_psnr`` / ``ae_ssim`` of the autoencoder's reconstruction of the ground truth (the ceiling);
+    ``copy_psnr`` / ``copy_ssim`` of repeating the last history frame; ``seconds_per_clip``; and the
+    ``pred`` / ``target`` / ``history`` uint8 clips (B×T×V×3×H×W).
+    """
+    module.eval()
+    g = module.generator
+    ae = module.autoencoder
+    length = g.horizon
+    target = batch.get(FUTURE_PIXELS)[:, :length]
+    preds, pred_lat = [], []
+    n = batch.batch_size[0]
+    t0 = time.perf_counter()
+    for start in range(0, n, chunk):
+        sub = (
+            batch[start : start + chunk]
+            .select(HISTORY_PIXELS, FLOW_POINTS, FLOW_VISIBLE, LANGUAGE_EMBEDDING)
+            .clone()
+        )
+        gens = [torch.Generator().manual_seed(seed + start + i) for i in range(sub.batch_size[0])]
+        out = module.generate(
+            sub, num_inference_steps, generator=gens, guidance_scale=guidance_scale, sampler=sampler
+        )
+        preds.append(out.get(PRED_FUTURE_PIXELS))
+        pred_lat.append(out.get(PRED_FUTURE_LATENTS))
+    seconds = time.perf_counter() - t0
+    pred, pred_latents = torch.cat(preds), torch.cat(pred_lat)
+    target_latents = ae.encode_frames(target)
+    res: dict[str, Any] = video_metrics(pred, target, pred_latents, target_latents)
+    recon = ae.decode_frames(target_latents)
+    ceiling = video_metrics(recon, target)
+    history = batch.get(HISTORY_PIXELS)
+    copy = history[:, -1:].expand_as(target)
+    copy_m = video_metrics(copy, target, ae.encode_frames(copy), target_latents)
+    for name, m in (("ae", ceiling), ("copy", copy_m)):
+        for k, v in m.items():
+            res[f"{name}_{k}"] = v
+    res["seconds_per_clip"] = seconds / n
+    res.update(pred=pred, target=target, history=history)
+    return res
+
+
+def side_by_side(
+    history: torch.Tensor, pred: torch.Tensor, target: torch.Tensor, max_clips: int = 4
+) -> np.ndarray:
+    """One image: per clip and view a row ``history frames | generated frames | ground-truth frames``.
+
+    Inputs B×T×V×3×H×W uint8 → H'×W'×3 uint8 (2-px white gaps between the three groups).
+    """
+    rows = []
+    for b in range(min(max_clips, pred.shape[0])):
+        for v in range(pred.shape[2]):
+            groups = [torch.cat(list(x[b, :, v]), dim=-1) for x in (history, pred, target)]
+            gap = torch.full((3, groups[0].shape[1], 2), 255, dtype=torch.uint8)
+            rows.append(torch.cat([groups[0], gap, groups[1], gap, groups[2]], dim=-1))
+            rows.append(torch.full((3, 2, rows[-1].shape[-1]), 255, dtype=torch.uint8))
+    return torch.cat(rows[:-1], dim=1).permute(1, 2, 0).numpy()
+
+
+def write_samples(
+    out_dir: Path, history: torch.Tensor, pred: torch.Tensor, target: torch.Tensor, fps: int = 4
+) -> list[str]:
+    """``samples.png`` (all frames side by side) and ``samples.mp4`` (last history | generated | truth, over time)."""
+    import cv2
+
+    out_dir.mkdir(parents=True, exist_ok=True)
+    png = out_dir / "samples.png"
+    with atomic_path(png) as tmp:
+        ok, buf = cv2.imencode(".png", cv2.cvtColor(side_by_side(history, pred, target), cv2.COLOR_RGB2BGR))
+        tmp.write_bytes(buf.tobytes())
+    mp4 = out_dir / "samples.mp4"
+    n = min(4, pred.shape[0])
+    frames = []
+    for i in range(pred.shape[1]):
+        rows = []
+        for b in range(n):
+            for v in range(pred.shape[2]):
+                rows.append(torch.cat([history[b, -1, v], pred[b, i, v], target[b, i, v]], dim=-1))
+        frames.append(torch.cat(rows, dim=-2).permute(1, 2, 0).numpy())
+    tmp = out_dir / ".samples.partial.mp4"  # OpenCV picks the container from the suffix
+    h, w = frames[0].shape[:2]
+    writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+    for f in frames:
+        writer.write(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR))
+    writer.release()
+    os.replace(tmp, mp4)
+    return [str(png), str(mp4)]
+
+
+def evaluate(
+    cfg: FlipConfig,
+    store: Any,
+    ckpt: str | Path,
+    out_dir: str | Path | None = None,
+    num_inference_steps: int | None = None,
+) -> dict[str, Any]:
+    """Evaluate a dynamics checkpoint on ``cfg.dynamics.eval_clips`` held-out clips with ground-truth flows.
+
+    Steps / guidance from ``cfg.dynamics`` (``num_inference_steps`` overrides). Returns the mean metrics
+    (floats) and, when ``out_dir`` is given, writes ``metrics.json`` (with per-clip values) and samples.
+    """
+    store = ae_trainer.open_store(store, cfg)
+    module = load_dynamics_module(ckpt)
+    dcfg = cfg.dynamics
+    steps = dcfg.num_inference_steps if num_inference_steps is None else num_inference_steps
+    batch = store.sample(dcfg.eval_clips, split="val", generator=torch.Generator().manual_seed(cfg.seed + 1))
+    res = generate_and_score(
+        module, batch, steps, seed=cfg.seed, guidance_scale=dcfg.guidance_scale, chunk=dcfg.eval_batch
+    )
+    summary: dict[str, Any] = {k: v for k, v in res.items() if isinstance(v, float)}
+    summary.update(
+        {
+            "clips": batch.batch_size[0],
+            "num_inference_steps": steps,
+            "variant": module.generator.cfg.variant,
+            "ckpt": str(ckpt),
+        }
+    )
+    if out_dir is not None:
+        out = Path(out_dir)
+        summary["files"] = write_samples(out, res["history"], res["pred"], res["target"])
+        per_clip = {k: v.tolist() for k, v in res.items() if isinstance(v, torch.Tensor) and v.dim() == 1}
+        write_text_atomic(out / "metrics.json", json.dumps({**summary, "per_clip": per_clip}, indent=2))
+    return summary

@@ -1,0 +1,205 @@
+import pytest
+import torch
+from tensordict.nn import TensorDictModule
+
+from flip_rl.config import AutoencoderConfig, DynamicsConfig
+from flip_rl.data.schema import FLOW_POINTS, HISTORY_PIXELS, make_synthetic_sample
+from flip_rl.errors import InputError
+from flip_rl.modules.autoencoder import LatentAutoencoder
+from flip_rl.modules.blocks import AdaLNZeroBlock
+from flip_rl.modules.dynamics import (
+    HISTORY_LATENTS,
+    PRED_FUTURE_LATENTS,
+    PRED_FUTURE_PIXELS,
+    FlowConditionedVideoDiT,
+    fold_views,
+    unfold_views,
+)
+
+S, H, L, V, E = 32, 2, 4, 2, 16
+
+
+@pytest.fixture(autouse=True)
+def _threads():
+    torch.set_num_threads(1)
+
+
+def make(variant="flip", kind="kl", **kw) -> FlowConditionedVideoDiT:
+    torch.manual_seed(0)
+    ae = LatentAutoencoder(AutoencoderConfig(kind=kind, block_out_channels=[8, 8], norm_num_groups=4), S)
+    kw = {"hidden": 32, "depth": 2, "heads": 2, "patch_size": 4 if kind == "kl" else 8, **kw}
+    cfg = DynamicsConfig(variant=variant, **kw)
+    return FlowConditionedVideoDiT(cfg, ae, image_size=S, views=V, history=H, horizon=L, embedding_dim=E)
+
+
+def sample(b=3, seed=0):
+    return make_synthetic_sample(
+        b,
+        history=H,
+        horizon=L,
+        views=V,
+        image_size=S,
+        grid=4,
+        embedding_dim=E,
+        generator=torch.Generator().manual_seed(seed),
+    )
+
+
+def randomise(module: FlowConditionedVideoDiT) -> None:
+    """Move the zero-initialised AdaLN-Zero parameters off zero so every branch has an effect."""
+    g = torch.Generator().manual_seed(1)
+    with torch.no_grad():
+        for name, p in module.denoiser.named_parameters():
+            if "ada" in name or "final.linear" in name or "cross_gate" in name:
+                p.copy_(torch.randn(p.shape, generator=g) * 0.05)
+
+
+def test_is_a_tensordict_module_with_the_contract_keys_and_shapes():
+    m = make()
+    assert isinstance(m, TensorDictModule)
+    td = m(sample())
+    assert td[PRED_FUTURE_PIXELS].shape == (3, L, V, 3, S, S) and td[PRED_FUTURE_PIXELS].dtype == torch.uint8
+    assert td[PRED_FUTURE_LATENTS].shape == (3, L, V, 4, 16, 16)
+    # the input history is untouched
+    assert torch.equal(td[HISTORY_PIXELS], sample()[HISTORY_PIXELS])
+
+
+def test_fold_unfold_views_round_trip():
+    x = torch.randn(2, 5, 3, 4)
+    assert torch.equal(unfold_views(fold_views(x), 3), x)
+    assert torch.equal(fold_views(x)[1 * 3 + 2], x[1, :, 2])
+
+
+def test_adaln_zero_blocks_start_as_identity_and_the_untrained_output_is_zero():
+    m = make()
+    d = m.denoiser
+    x = torch.randn(5, 7, 32)
+    c = torch.randn(5, 32)
+    ctx = torch.randn(5, 3, 32)
+    for block in d.blocks:
+        assert isinstance(block, AdaLNZeroBlock)
+        out = block(x, c, ctx if block.cross is not None else None)
+        assert torch.equal(out, x)
+    td = sample()
+    hist = fold_views(m.encode_history(td))
+    noisy = torch.randn(3 * V, L, 4, 16, 16)
+    pts = fold_views(td[FLOW_POINTS], time_dim=False)
+    vis = fold_views(td["flow", "visible"], time_dim=False)
+    out = d(
+        noisy,
+        hist,
+        torch.full((3 * V,), 500),
+        td["language_embedding"].repeat_interleave(V, 0),
+        torch.arange(V).repeat(3),
+        pts,
+        vis,
+    )
+    assert out.shape == noisy.shape and torch.equal(out, torch.zeros_like(out))
+
+
+def test_spatial_and_temporal_blocks_alternate_and_only_flip_cross_attends():
+    flip, sc, noflow = make("flip", depth=4), make("sc", depth=4), make("noflow", depth=4)
+    assert [b.cross is not None for b in flip.denoiser.blocks] == [True, False, True, False]
+    assert all(b.cross is None for b in sc.denoiser.blocks + noflow.denoiser.blocks)
+    assert noflow.denoiser.flow is None and sc.denoiser.flow is not None
+
+
+@pytest.mark.parametrize("variant,uses_flow", [("flip", True), ("sc", True), ("noflow", False)])
+def test_output_depends_on_the_flow_only_when_the_variant_uses_it(variant, uses_flow):
+    m = make(variant)
+    randomise(m)
+    td = sample()
+    g = lambda: [torch.Generator().manual_seed(i) for i in range(3)]  # noqa: E731
+    a = m.generate(td.clone(), 2, generator=g())[PRED_FUTURE_LATENTS]
+    moved = td.clone()
+    moved[FLOW_POINTS] = moved[FLOW_POINTS] + torch.linspace(0, 6, L)[None, None, :, None, None]
+    b = m.generate(moved, 2, generator=g())[PRED_FUTURE_LATENTS]
+    assert (not torch.allclose(a, b, atol=1e-5)) == uses_flow
+
+
+def test_history_is_kept_clean_during_sampling():
+    """Every denoiser call of the sampler sees the same, clean history latents and only the L future frames."""
+    m = make()
+    randomise(m)
+    td = sample()
+    clean = fold_views(m.encode_history(td))
+    seen = []
+    orig = m.denoiser.forward
+
+    def spy(noisy, history, *args, **kw):
+        seen.append((noisy.shape, history.clone()))
+        return orig(noisy, history, *args, **kw)
+
+    m.denoiser.forward = spy
+    m.generate(td, 3)
+    assert len(seen) == 3
+    for shape, hist in seen:
+        assert shape[1] == L and torch.equal(hist, clean)
+
+
+def test_generate_reuses_a_history_encoding_and_per_row_generators_are_batch_independent():
+    m = make()
+    randomise(m)
+    td = sample()
+    enc = m.encode_history(td)
+    seeds = [torch.Generator().manual_seed(10 + i) for i in range(3)]
+    full = m.generate(td.clone(), 2, generator=seeds)[PRED_FUTURE_LATENTS]
+    seeds = [torch.Generator().manual_seed(10 + i) for i in range(3)]
+    cached = m.generate(td.clone(), 2, generator=seeds, history_encoding=enc)[PRED_FUTURE_LATENTS]
+    assert torch.allclose(full, cached)
+    # candidates: rows repeated, with the history encoding indexed, in one call
+    idx = torch.tensor([2, 2, 0])
+    cand = td[idx].clone()
+    cand[HISTORY_LATENTS] = enc[idx]
+    out = m.generate(
+        cand,
+        2,
+        generator=[
+            torch.Generator().manual_seed(12),
+            torch.Generator().manual_seed(12),
+            torch.Generator().manual_seed(10),
+        ],
+    )
+    assert torch.allclose(out[PRED_FUTURE_LATENTS][0], full[2], atol=1e-4)
+    assert torch.allclose(out[PRED_FUTURE_LATENTS][1], full[2], atol=1e-4)
+    assert torch.allclose(out[PRED_FUTURE_LATENTS][2], full[0], atol=1e-4)
+
+
+def test_guidance_and_dpmsolver_run_and_change_the_sample():
+    m = make()
+    randomise(m)
+    td = sample()
+    g = lambda: torch.Generator().manual_seed(0)  # noqa: E731
+    base = m.generate(td.clone(), 3, generator=g())[PRED_FUTURE_LATENTS]
+    guided = m.generate(td.clone(), 3, generator=g(), guidance_scale=3.0)[PRED_FUTURE_LATENTS]
+    dpm = m.generate(td.clone(), 3, generator=g(), sampler="dpmsolver")[PRED_FUTURE_LATENTS]
+    assert torch.isfinite(guided).all() and torch.isfinite(dpm).all()
+    assert not torch.allclose(base, guided) and not torch.allclose(base, dpm)
+
+
+def test_pixel_autoencoder_and_learned_sigma_shapes():
+    m = make(kind="pixel", learn_sigma=True)
+    assert m.denoiser.out_channels == 6
+    td = m.generate(sample(2), 2)
+    assert td[PRED_FUTURE_PIXELS].shape == (2, L, V, 3, S, S)
+    assert td[PRED_FUTURE_LATENTS].shape == (2, L, V, 3, S, S)
+
+
+def test_bad_inputs_raise_clear_errors():
+    m = make()
+    td = sample()
+    bad = td.clone()
+    bad[HISTORY_PIXELS] = bad[HISTORY_PIXELS][:, :1]
+    with pytest.raises(InputError, match="history"):
+        m.generate(bad, 2)
+    bad = td.clone()
+    bad[FLOW_POINTS] = bad[FLOW_POINTS][:, :, :2]
+    bad["flow", "visible"] = bad["flow", "visible"][:, :, :2]
+    with pytest.raises(InputError, match="flow steps"):
+        m.generate(bad, 2)
+    with pytest.raises(InputError, match="num_inference_steps"):
+        m.generate(td.clone(), 0)
+    with pytest.raises(InputError, match="variant"):
+        make("lvdm")
+    with pytest.raises(InputError, match="patch_size"):
+        make(patch_size=3)
