@@ -5,7 +5,7 @@
     td["obs", "pixels"]                    # V×3×H×W uint8, upright (rows flipped from MuJoCo's buffer)
     td["obs", "proprio"]                   # 15 float32 (see flip_rl.envs.observations)
     td["obs", "sim_state"]                 # S float64, env.raw_env.sim.get_state().flatten()
-    td["language_instruction"], td["success"]
+    td["language_instruction"], td["success"], td["init_state_id"]
 
 ``views=()`` builds no offscreen renderer (physics only, ~16 ms/step): scripted experts run this way and
 frames are re-rendered later from ``("obs","sim_state")`` with :class:`flip_rl.envs.replay.StateRenderer`.
@@ -16,7 +16,7 @@ Built on TorchRL's :class:`~torchrl.envs.LiberoWrapper` (init-state selection, t
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -62,6 +62,8 @@ class FlipLiberoEnv(LiberoWrapper):
         self.task = task
         self.last_raw_obs: dict[str, np.ndarray] | None = None
         self.current_init_state_id: int | None = None
+        self.init_state_sequence: list[int] | None = None  # episode k starts at sequence[k % len]
+        self.truncate_when: Callable[[], bool] | None = None  # extra truncation test, checked every step
         kwargs.setdefault("flip_image", False)
         super().__init__(env, camera=self.views[0] if self.views else "agentview", **kwargs)
 
@@ -95,6 +97,7 @@ class FlipLiberoEnv(LiberoWrapper):
             obs=observation,
             language_instruction=NonTensor(shape=(), example_data=self.instruction, device=self.device),
             success=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
+            init_state_id=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
             shape=(),
         )
         if self.group_repeats is not None:
@@ -113,6 +116,13 @@ class FlipLiberoEnv(LiberoWrapper):
             truncated=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
             shape=(),
         )
+
+    def _select_init_state(self) -> np.ndarray | None:
+        if self.init_state_sequence:
+            index = int(self.init_state_sequence[self._episode_count % len(self.init_state_sequence)])
+            self._current_init_state_index = index
+            return self.init_states[index]
+        return super()._select_init_state()
 
     def _read_pixels(self, obs: dict) -> torch.Tensor:
         from robosuite import macros
@@ -134,6 +144,9 @@ class FlipLiberoEnv(LiberoWrapper):
                     "sim_state": torch.from_numpy(self._env.sim.get_state().flatten().astype(np.float64)),
                 },
                 "success": torch.tensor([success], dtype=torch.bool),
+                "init_state_id": torch.tensor(
+                    [-1 if self.current_init_state_id is None else self.current_init_state_id]
+                ),
             },
             batch_size=[],
             device=self.device,
@@ -202,6 +215,8 @@ class FlipLiberoEnv(LiberoWrapper):
         obs = self._observe(self._env)
         success = bool(self._env.check_success())
         truncated = self.max_episode_steps is not None and self._elapsed >= self.max_episode_steps
+        if self.truncate_when is not None and not success:
+            truncated = truncated or bool(self.truncate_when())
         out = self._read_obs(obs, success=success)
         out["reward"] = torch.tensor([float(success)])
         out["terminated"] = torch.tensor([success], dtype=torch.bool)
@@ -213,8 +228,20 @@ class FlipLiberoEnv(LiberoWrapper):
         """Use LIBERO's fixed init state ``index`` for the following resets (``init_state_mode="fixed"``)."""
         if not 0 <= int(index) < len(self.init_states):
             raise InputError(f"init state id {index} out of range (this task has {len(self.init_states)})")
+        self.init_state_sequence = None
         self.init_state_mode = "fixed"
         self.init_state_id = int(index)
+
+    def set_init_state_sequence(self, indices: Sequence[int]) -> None:
+        """Start the next episodes at LIBERO's fixed init states ``indices[0], indices[1], …`` (cycling)."""
+        indices = [int(i) for i in indices]
+        bad = [i for i in indices if not 0 <= i < len(self.init_states)]
+        if not indices or bad:
+            raise InputError(
+                f"init state ids {bad or indices} invalid (this task has {len(self.init_states)})"
+            )
+        self.init_state_sequence = indices
+        self._episode_count = 0
 
     def close(self, *, raise_if_closed: bool = True) -> None:
         try:

@@ -1,0 +1,115 @@
+"""Demo collection write path with a stand-in expert: successes vs failures, layout, resume, atomicity."""
+
+from __future__ import annotations
+
+import h5py
+import numpy as np
+import pytest
+from libero.libero.envs.env_wrapper import ControlEnv
+
+from flip_rl.collectors.demos import collect_demos
+from flip_rl.config import CollectConfig, EnvConfig
+from flip_rl.data.hdf5 import load_episodes, validate_libero_hdf5
+from flip_rl.data.schema import PIXELS
+from flip_rl.envs.experts.base import ScriptedExpert
+
+TASK = "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"
+SIZE = 16
+
+
+class StandInExpert(ScriptedExpert):
+    """Moves the arm down a little; 'succeeds' (see the patched check_success) on even init states."""
+
+    def __init__(self, task_name: str):
+        super().__init__(task_name)
+        self.steps = 0
+
+    def reset(self, env):
+        super().reset(env)
+        self.steps = 0
+
+    def act(self, obs):
+        self.steps += 1
+        return np.array([0.0, 0.0, -0.3, 0.0, 0.0, 0.0, -1.0])
+
+    @property
+    def finished(self) -> bool:
+        return self.steps >= 6
+
+
+@pytest.fixture
+def fake_success(monkeypatch):
+    """Success after 4 expert steps on even init-state ids (the init state's first qpos value tags it)."""
+    state = {"expert": None}
+
+    def factory(suite, task_id):
+        state["expert"] = StandInExpert(TASK)
+        return state["expert"]
+
+    def check_success(self):
+        e = state["expert"]
+        return e is not None and e.steps >= 4 and state.get("even", False)
+
+    monkeypatch.setattr(ControlEnv, "check_success", check_success)
+    return factory, state
+
+
+def test_collect_writes_successes_and_failures_and_resumes(tmp_path, fake_success, monkeypatch):
+    factory, state = fake_success
+    from flip_rl.envs import libero as libero_mod
+
+    original = libero_mod.FlipLiberoEnv._select_init_state
+
+    def select(self):  # mark even init states as the succeeding ones
+        out = original(self)
+        state["even"] = self._current_init_state_index % 2 == 0
+        return out
+
+    monkeypatch.setattr(libero_mod.FlipLiberoEnv, "_select_init_state", select)
+    cfg = CollectConfig(max_steps=12, steps_after_finished=2, frames_per_batch=8, max_attempts_factor=2)
+    kwargs = dict(
+        image_size=SIZE,
+        views=["agentview", "robot0_eye_in_hand"],
+        init_state_offset=3,
+        collect_cfg=cfg,
+        env_cfg=EnvConfig(settle_steps=2),
+        expert_factory=factory,
+        env_kwargs={"hard_reset": False},  # fast resets for this test
+        progress=False,
+        log=lambda s: None,
+    )
+    files = collect_demos("libero_10", [0], 1, out=tmp_path, **kwargs)
+    demo = tmp_path / f"{TASK}_demo.hdf5"
+    fails = tmp_path / "failures" / f"{TASK}_failures.hdf5"
+    assert files == [demo]
+    s = validate_libero_hdf5(demo)
+    assert s.demos == ["demo_0"] and s.image_size == SIZE
+    assert s.views == ["agentview", "robot0_eye_in_hand"]
+    with h5py.File(demo) as f, h5py.File(fails) as g:
+        d = f["data/demo_0"]
+        assert d.attrs["init_state_id"] == 4  # 3 failed (odd), 4 succeeded
+        assert d["actions"].shape == (4, 7)  # ends at the first successful step
+        assert list(d["rewards"][:]) == [0, 0, 0, 1]
+        assert f["data"].attrs["num_demos"] == 1
+        fd = g["data/demo_0"]
+        assert fd.attrs["init_state_id"] == 3 and not fd.attrs["success"]
+        assert fd.attrs["failure"] == "expert finished without success"
+        assert fd["actions"].shape[0] == 8  # 6 plan steps, then steps_after_finished=2 more
+        assert fd["obs/agentview_rgb"].shape == (8, SIZE, SIZE, 3)
+
+    # resume: two more demos; init states 3 and 4 are skipped, 5 fails, 6 succeeds, 7 fails, 8 succeeds
+    collect_demos("libero_10", [0], 3, out=tmp_path, **kwargs)
+    s = validate_libero_hdf5(demo)
+    assert len(s.demos) == 3
+    with h5py.File(demo) as f, h5py.File(fails) as g:
+        assert [f[f"data/{d}"].attrs["init_state_id"] for d in s.demos] == [4, 6, 8]
+        assert sorted(g[f"data/{d}"].attrs["init_state_id"] for d in g["data"]) == [3, 5, 7]
+    assert not list(tmp_path.rglob(".*.tmp"))
+
+    # the demos load back as schema rows; frames are the re-rendered, upright ones
+    meta, rows = next(load_episodes(demo))
+    assert rows[PIXELS].shape == (4, 2, 3, SIZE, SIZE) and meta["task_id"] == 0
+    # a rerun with enough demos does nothing
+    before = demo.stat().st_mtime_ns
+    collect_demos("libero_10", [0], 3, out=tmp_path, **kwargs)
+    assert demo.stat().st_mtime_ns == before
