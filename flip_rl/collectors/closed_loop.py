@@ -126,8 +126,11 @@ def run_task(
     episodes: int,
     video_dir: Path | None = None,
     desc: str = "episodes",
+    keep: list | None = None,
 ) -> list[dict[str, Any]]:
-    """Run ``episodes`` complete episodes with a TorchRL ``Collector``; per-episode results."""
+    """Run ``episodes`` complete episodes with a TorchRL ``Collector``; per-episode results.
+
+    ``keep``: a list that receives each episode's trajectory (TensorDict[T], TorchRL layout)."""
     from torchrl.collectors import Collector
 
     collector = Collector(env, agent, frames_per_batch=1, total_frames=-1, trajs_per_batch=1)
@@ -158,6 +161,8 @@ def run_task(
                 write_mp4(path, episode_frames(traj, agent), fps=20)
                 result["video"] = str(path)
             out.append(result)
+            if keep is not None:
+                keep.append(traj)
             bar.update(1)
             bar.set_postfix(success=f"{sum(r['success'] for r in out)}/{len(out)}")
             if len(out) >= episodes:
