@@ -145,7 +145,23 @@ class FlipWorldModel(nn.Module):
         self.calls[name] += 1
 
     def _time_decoder(self) -> None:
-        """Record the autoencoder's share of the dynamics time under ``timings["decode"]``."""
+        """Record the denoiser's and the autoencoder decoder's shares of the dynamics time
+        (``timings["denoise"]``, ``calls["denoise"]``, ``timings["decode"]``)."""
+        denoiser = getattr(self.dynamics, "denoiser", None)
+        if isinstance(denoiser, nn.Module):
+            starts: list[float] = []
+
+            def pre(module, args):
+                starts.append(time.perf_counter())
+
+            def post(module, args, out):
+                if self.device.type == "cuda":
+                    torch.cuda.synchronize()
+                self.timings["denoise"] += time.perf_counter() - starts.pop()
+                self.calls["denoise"] += 1
+
+            denoiser.register_forward_pre_hook(pre)
+            denoiser.register_forward_hook(post)
         ae = getattr(self.dynamics, "autoencoder", None)
         decode = getattr(ae, "decode_frames", None)
         if not callable(decode):
