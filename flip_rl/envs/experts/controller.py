@@ -1,7 +1,9 @@
 """End-effector waypoint controller: P-I on position (capped integral), P on orientation, for OSC_POSE.
 
 Orientation targets are "gripper pointing down, rotated by yaw ψ about world z":
-``R(ψ) = Rz(ψ) · diag(1, -1, -1)``; the fingers then close along ``Rz(ψ) · (0, -1, 0)``.
+``R(ψ) = Rz(ψ) · diag(1, -1, -1)`` for the frame of the ``gripper0_grip_site`` site (the one OSC
+controls; ``robot0_eef_quat`` is turned 90° from it). The fingers close along the site's x axis,
+``(cos ψ, sin ψ, 0)``; at the robot's home pose ψ ≈ 90°.
 OSC_POSE rotation deltas are in the world frame, so the rotation action is the world-frame
 axis-angle error ``log(R_target · R_current^T)`` times a gain.
 """
@@ -13,6 +15,7 @@ import numpy as np
 from flip_rl.envs.experts.params import GAINS, ControllerGains
 
 DOWN = np.diag([1.0, -1.0, -1.0])
+HOME_YAW = np.pi / 2  # grip-site yaw of LIBERO's home pose; yaws are chosen within ±90° of it
 
 
 def rot_z(yaw: float) -> np.ndarray:
@@ -54,7 +57,7 @@ def quat_xyzw_to_matrix(quat: np.ndarray) -> np.ndarray:
     )
 
 
-def nearest_symmetric_yaw(yaw: float, reference: float = 0.0) -> float:
+def nearest_symmetric_yaw(yaw: float, reference: float = HOME_YAW) -> float:
     """The yaw equivalent to ``yaw`` modulo π (the gripper is symmetric) closest to ``reference``."""
     return reference + (yaw - reference + np.pi / 2) % np.pi - np.pi / 2
 

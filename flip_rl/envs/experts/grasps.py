@@ -11,12 +11,14 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from flip_rl.envs.experts.clearance import clear_offset
 from flip_rl.envs.experts.controller import nearest_symmetric_yaw
 from flip_rl.envs.experts.geometry import body_subtree, collision_geoms
 from flip_rl.envs.experts.params import GRIPPER
 from flip_rl.envs.experts.scene import Scene
 
 TIP_CLEARANCE = 0.004  # fingertips this far above the object's bottom (m)
+PRE_OPEN_MARGIN = 0.02  # fingers open to the object's width plus this before the descent (m)
 
 
 @dataclass
@@ -30,21 +32,27 @@ class Grasp:
 
 def closing_yaw(axis_yaw: float) -> float:
     """Gripper yaw whose fingers close along the horizontal direction ``axis_yaw`` (rad)."""
-    return nearest_symmetric_yaw(axis_yaw + np.pi / 2)
+    return nearest_symmetric_yaw(axis_yaw)
 
 
-def box_grasp(scene: Scene, name: str, depth: float | None = None) -> Grasp:
+def box_grasp(scene: Scene, name: str, depth: float | None = None, avoid: bool = True) -> Grasp:
     """Grasp object ``name`` at its box centre across the narrow side.
 
     ``depth``: if given, the fingertips go this far below the box top instead of to the centre.
+    ``avoid``: slide the grasp along the object's long side (and within the fingers' slack) away
+    from neighbours the fingers or the palm would hit.
     """
     box = scene.box(name)
-    (narrow_yaw, narrow_half), _ = box.horizontal_axes()
+    (narrow_yaw, narrow_half), (_, wide_half) = box.horizontal_axes()
     z = box.center[2] if depth is None else box.top - depth + GRIPPER.fingertip_below_eef
     z = max(z, box.bottom + GRIPPER.fingertip_below_eef + TIP_CLEARANCE)
-    return Grasp(
-        pos=np.array([box.center[0], box.center[1], z]), yaw=closing_yaw(narrow_yaw), width=2 * narrow_half
-    )
+    pos = np.array([box.center[0], box.center[1], z])
+    yaw = closing_yaw(narrow_yaw)
+    width = 2 * narrow_half
+    if avoid:
+        along = max(wide_half - 0.02, 0.0)
+        pos[:2] += clear_offset(scene, name, pos, yaw, width + PRE_OPEN_MARGIN, along=along, across=0.006)
+    return Grasp(pos=pos, yaw=yaw, width=width)
 
 
 def mug_body_and_handle(scene: Scene, name: str) -> tuple[np.ndarray, float, np.ndarray]:
@@ -81,4 +89,4 @@ def mug_rim_grasp(scene: Scene, name: str, depth: float = 0.03, prefer: np.ndarr
     wall = centre + side * (radius - 0.006)
     z = box.top - depth + GRIPPER.fingertip_below_eef
     yaw = closing_yaw(float(np.arctan2(side[1], side[0])))
-    return Grasp(pos=np.array([wall[0], wall[1], z]), yaw=yaw, width=0.01)
+    return Grasp(pos=np.array([wall[0], wall[1], z]), yaw=yaw, width=GRIPPER.max_opening)

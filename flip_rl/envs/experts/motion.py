@@ -107,6 +107,21 @@ class Motion:
         self.grip = CLOSE
         yield from self.hold(steps)
 
+    def preshape(self, width: float, max_steps: int = 10) -> Actions:
+        """From open, close the fingers to about ``width`` (m) and hold them there (gripper action 0).
+
+        robosuite's Panda gripper integrates ``sign(action)`` by 0.01 per substep into a command
+        ``c`` in [-1, 1] (0.25 per env step); the opening width is ``0.04·(1 − c)``.
+        """
+        gripper = self.scene.task_env.robots[0].gripper
+        target = 1.0 - min(max(width, 0.0), GRIPPER.max_opening) / 0.04
+        self.grip = CLOSE
+        for _ in range(max_steps):
+            if float(gripper.current_action[1]) >= target - 0.125:
+                break
+            yield self.action(self.scene.eef_pos())
+        self.grip = 0.0
+
     def open_gripper(self, steps: int = GRIPPER.open_steps) -> Actions:
         self.grip = OPEN
         yield from self.hold(steps)

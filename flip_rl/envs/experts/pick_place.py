@@ -8,7 +8,7 @@ from collections.abc import Callable
 import numpy as np
 
 from flip_rl.envs.experts.controller import nearest_symmetric_yaw, rot_z
-from flip_rl.envs.experts.grasps import Grasp, box_grasp
+from flip_rl.envs.experts.grasps import PRE_OPEN_MARGIN, Grasp, box_grasp
 from flip_rl.envs.experts.motion import CLOSE, OPEN, Actions, Motion
 from flip_rl.envs.experts.placements import Placement
 from flip_rl.envs.experts.scene import Scene
@@ -40,7 +40,11 @@ def pick(
         motion.grip = OPEN
         if scene.eef_pos()[2] < above[2] - 0.02:
             yield from motion.lift_to(above[2])
-        yield from motion.move(above, yaw=grasp.yaw, tol=0.015, rot_tol=0.1, max_steps=150)
+        # travel level, then straight down: a diagonal descent sweeps the hand through containers' rims
+        level = np.array([above[0], above[1], max(above[2], scene.eef_pos()[2])])
+        yield from motion.move(level, yaw=grasp.yaw, tol=0.015, rot_tol=0.1, max_steps=150)
+        yield from motion.move(above, tol=0.015, rot_tol=0.1, max_steps=60)
+        yield from motion.preshape(grasp.width + PRE_OPEN_MARGIN)
         yield from motion.move(above, tol=0.005, rot_tol=0.05, max_steps=30, speed=0.5, stall=4)
         yield from motion.move(grasp.pos, tol=0.006, rot_tol=0.08, max_steps=80, speed=0.6, stall=6)
         z_before = scene.pos(name)[2]
@@ -69,7 +73,7 @@ def place(
     yaw = yaw0
     if target.align_yaw is not None:
         (narrow_yaw, _), _ = scene.box(name).horizontal_axes()
-        yaw = nearest_symmetric_yaw(yaw0 + (target.align_yaw - narrow_yaw), reference=0.0)
+        yaw = nearest_symmetric_yaw(yaw0 + (target.align_yaw - narrow_yaw))
     offset = rot_z(yaw) @ offset_local
 
     def eef_for(bottom_z: float) -> np.ndarray:
