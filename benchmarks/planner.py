@@ -59,6 +59,7 @@ def time_plan(planner: BeamSearchPlanner, start, repeats: int) -> dict:
     """Median wall time of ``repeats`` planning calls (after one warm-up) and the per-module split."""
     wm = planner.world_model
     dev = wm.device
+    planner.reset_seed()
     planner(start.clone())  # warm-up (allocations, lazy init, compile)
     walls, mods = [], {m: [] for m in (*MODULES, "decode", "denoise")}
     _reset_peak(dev)
@@ -66,6 +67,7 @@ def time_plan(planner: BeamSearchPlanner, start, repeats: int) -> dict:
         wm.reset_timings()
         if dev.type == "cuda":
             torch.cuda.synchronize()
+        planner.reset_seed()  # every call draws the same noise: batched and loop plans are comparable
         t0 = time.perf_counter()
         out = planner(start.clone())
         if dev.type == "cuda":
@@ -195,7 +197,7 @@ def main(argv: list[str] | None = None) -> int:
         "",
         "## Batched vs literal loop (Algorithm 1 as written), one planning step",
         "",
-        "| B×A | batched s | loop s | loop / batched | candidates/s (batched) | time split (batched) | peak MB batched / loop | same choices |",
+        "| B×A | batched s | loop s | loop / batched | candidates/s (batched) | time split (batched) | peak MB batched / loop | same choices as the loop |",
         "|---|---|---|---|---|---|---|---|",
     ]
     print("\n".join(lines), flush=True)
@@ -210,10 +212,16 @@ def main(argv: list[str] | None = None) -> int:
         same = all(
             torch.equal(x["choice"], y["choice"]) for x, y in zip(batched.trace, looped.trace, strict=True)
         )
+        dv = max(
+            float((x["reward"] - y["reward"]).abs().max())
+            for x, y in zip(batched.trace, looped.trace, strict=True)
+        )
+        spread = float(batched.trace[0]["reward"].std())
         results[size] = rb
         row = (
             f"| {b}×{a} | {rb['wall']:.2f} | {rl['wall']:.2f} | {rl['wall'] / rb['wall']:.1f}× | "
-            f"{b * a / rb['wall']:.1f} | {fmt_split(rb)} | {rb['peak_mb']:.0f} / {rl['peak_mb']:.0f} | {same} |"
+            f"{b * a / rb['wall']:.1f} | {fmt_split(rb)} | {rb['peak_mb']:.0f} / {rl['peak_mb']:.0f} | {same}"
+            f" (max value diff {dv:.1e}; value spread {spread:.1e}) |"
         )
         lines.append(row)
         print(row, flush=True)
