@@ -150,6 +150,7 @@ def annotate_hdf5(
                 source = _source(path, meta["demo"])
                 if store.has_source(source):
                     continue
+                store.task_index(meta["language_instruction"])  # embed a new task before timing
                 start = time.perf_counter()
                 pixels = rows.get(PIXELS)
                 states = rows.get(SIM_STATE).numpy() if SIM_STATE in rows.keys(True) else None

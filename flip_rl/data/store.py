@@ -103,6 +103,12 @@ def _language_of(rows: TensorDict) -> str | None:
     return None if val is None else str(val)
 
 
+def _take(column: torch.Tensor, rows: torch.Tensor) -> torch.Tensor:
+    """Rows of a (memory-mapped) column at an index tensor of any shape → rows.shape + column.shape[1:]."""
+    flat = torch.index_select(column.as_subclass(torch.Tensor), 0, rows.reshape(-1))
+    return flat.reshape(*rows.shape, *column.shape[1:])
+
+
 class ClipStore:
     """An on-disk, append-only store of annotated episodes (see module docstring). Build with :meth:`create`,
     :meth:`open` or :meth:`open_or_create`; ``history``/``future``/``action_horizon`` set what :meth:`sample`
@@ -327,7 +333,8 @@ class ClipStore:
 
     # -- adding -------------------------------------------------------------------------------------
 
-    def _task_index(self, language: str) -> int:
+    def task_index(self, language: str) -> int:
+        """Index of the task with this instruction; a new task is added (its embedding computed) if needed."""
         for t in self._doc["tasks"]:
             if t["language_instruction"] == language:
                 return int(t["task_index"])
@@ -419,7 +426,7 @@ class ClipStore:
         if success is None:
             success = bool(torch.as_tensor(rows.get(SUCCESS)).any()) if SUCCESS in rows.keys() else False
         eid = len(self._doc["episodes"])
-        task = self._task_index(language)
+        task = self.task_index(language)
         out = self._normalise_rows(rows, eid, task, bool(success))
         if split is None:
             n_val = sum(1 for e in self._doc["episodes"] if e["task_index"] == task and e["split"] == "val")
@@ -479,30 +486,29 @@ class ClipStore:
         rows = clip_rows(current, start, stop, clip_offsets(h, f))  # B×(h+F)
         data = storage._storage
         b = current.shape[0]
-        pixels = data.get(PIXELS)[rows.reshape(-1)].reshape(b, h + f, *data.get(PIXELS).shape[1:])
-        proprio = data.get(PROPRIO)[rows[:, :h].reshape(-1)].reshape(b, h, -1)
+        pixels = _take(data.get(PIXELS), rows)  # B×(h+F)×V×3×H×W
         act_rows = clip_rows(current, start, stop, torch.arange(ta))
         in_episode = (current[:, None] + torch.arange(ta)[None]) <= stop[:, None]
-        task = data.get(TASK_INDEX)[current]
+        task = _take(data.get(TASK_INDEX), current)
         raw_hist = current[:, None] + clip_offsets(h, 0)[None]
         out = TensorDict(
             {
                 HISTORY_PIXELS: pixels[:, :h],
-                HISTORY_PROPRIO: proprio,
+                HISTORY_PROPRIO: _take(data.get(PROPRIO), rows[:, :h]),
                 HISTORY_VALID: raw_hist >= start[:, None],
                 FUTURE_PIXELS: pixels[:, h:],
-                FLOW_POINTS: data.get(FLOW_POINTS)[current],
-                FLOW_VISIBLE: data.get(FLOW_VISIBLE)[current],
+                FLOW_POINTS: _take(data.get(FLOW_POINTS), current),
+                FLOW_VISIBLE: _take(data.get(FLOW_VISIBLE), current),
                 LANGUAGE_EMBEDDING: self.language_table[task],
-                ACTION: data.get(ACTION)[act_rows.reshape(-1)].reshape(b, ta, ACTION_DIM),
-                ACTION_MASK: data.get(ACTION_MASK)[act_rows.reshape(-1)].reshape(b, ta) & in_episode,
+                ACTION: _take(data.get(ACTION), act_rows),
+                ACTION_MASK: _take(data.get(ACTION_MASK), act_rows) & in_episode,
                 TASK_INDEX: task,
-                EPISODE: data.get(EPISODE)[current],
-                STEP: data.get(STEP)[current],
+                EPISODE: _take(data.get(EPISODE), current),
+                STEP: _take(data.get(STEP), current),
             },
             batch_size=[b],
         )
-        return out.apply(lambda x: x.as_subclass(torch.Tensor) if isinstance(x, torch.Tensor) else x)
+        return out
 
     def buffer(
         self, split: str | None = "train", clips_per_batch: int | None = None
