@@ -45,6 +45,7 @@ def put_on_site(name: str, site: str, offset_xy=(0.0, 0.0), grasp=box_grasp, exc
 BASKET = "basket_1_contain_region"
 # grasped near the top, cans hang low: released with the palm above the basket rim they drop little
 CAN_GRASP = partial(box_grasp, depth=0.025)
+BOOK_GRASP = partial(box_grasp, avoid=False)
 
 
 def _task_skills() -> dict[int, list[Skill]]:
@@ -58,7 +59,14 @@ def _task_skills() -> dict[int, list[Skill]]:
             put_on("porcelain_mug_1", "plate_1", grasp=mug_rim_grasp),
             put_on("white_yellow_mug_1", "plate_2", grasp=mug_rim_grasp),
         ],
-        5: [put_in("black_book_1", "desk_caddy_1_back_contain_region", exclude=("desk_caddy_1",))],
+        5: [
+            put_in(
+                "black_book_1",
+                "desk_caddy_1_back_contain_region",
+                grasp=BOOK_GRASP,
+                exclude=("desk_caddy_1",),
+            )
+        ],
         6: [
             put_on("porcelain_mug_1", "plate_1", grasp=mug_rim_grasp),
             put_on_site("chocolate_pudding_1", "living_room_table_plate_right_region"),

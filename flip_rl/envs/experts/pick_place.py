@@ -88,7 +88,16 @@ def place(
     carry = release.copy()
     carry[2] = carry_z
     yield from motion.move(carry, yaw=yaw, tol=0.012, rot_tol=0.06, max_steps=200)
-    yield from motion.move(release, tol=0.006, rot_tol=0.06, max_steps=100, speed=0.6, stall=6)
+
+    def live(z: float):  # the object may have slipped in the grasp: aim its *current* origin at the target
+        def target_now() -> np.ndarray:
+            held = scene.pos(name) - scene.eef_pos()
+            return np.array([target.origin_xy[0] - held[0], target.origin_xy[1] - held[1], z])
+
+        return target_now
+
+    yield from motion.move(live(carry_z), tol=0.005, rot_tol=0.06, max_steps=40, speed=0.5, stall=5)
+    yield from motion.move(live(release[2]), tol=0.006, rot_tol=0.06, max_steps=100, speed=0.6, stall=6)
     yield from motion.hold(release_wait, release)
     yield from motion.open_gripper()
     yield from motion.lift_to(scene.eef_pos()[2] + RETREAT_HEIGHT, max_steps=40)
