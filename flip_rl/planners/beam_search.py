@@ -77,6 +77,9 @@ class BeamSearchPlanner(MPCPlannerBase):
         if not 0.0 < cfg.gamma <= 1.0:
             raise InputError(f"planner.gamma={cfg.gamma}; expected in (0, 1]")
         super().__init__(env, action_key=env.flow_key)
+        # what the planner reads and writes (so TensorDictSequential(planner, policy) sees its plan keys)
+        self.in_keys = list(BEAM_KEYS)
+        self.out_keys = [env.flow_key, *PLAN_KEYS]
         self.config = cfg
         self.seeds = PlanSeeds(cfg.seed)
         self.calls = 0  # planning calls so far: each call draws fresh noise

@@ -179,6 +179,18 @@ def test_flip_nv_picks_at_random_without_the_value():
     assert v_flip > v_nv
 
 
+def test_planner_declares_its_keys_and_composes_in_a_sequence():
+    from tensordict.nn import TensorDictSequential
+
+    env = make_env()
+    planner = BeamSearchPlanner(env, beams=2, candidates=2, steps=2)
+    assert set(planner.in_keys) == {("history", "pixels"), ("query", "points"), "language_embedding"}
+    assert set(PLAN_KEYS) <= set(planner.out_keys)
+    seq = TensorDictSequential(planner)
+    out = seq(make_start(1))  # a plain observation (no env.reset): what an acting agent passes
+    assert out.get(PLAN_VIDEO).shape[0] == 1
+
+
 def test_planner_is_a_policy_of_the_world_model_env():
     env = make_env()
     planner = BeamSearchPlanner(env, beams=2, candidates=2, steps=2)
