@@ -31,6 +31,7 @@ def run_task(args: tuple[str, int, list[int], int, int]) -> dict:
     suite, task_id, indices, max_steps, settle = args
     from flip_rl.envs.experts import make_expert
     from flip_rl.envs.experts.rollout import (
+        EpisodeResult,
         libero_init_states,
         libero_task,
         make_state_env,
@@ -43,7 +44,11 @@ def run_task(args: tuple[str, int, list[int], int, int]) -> dict:
     expert = make_expert(suite, task_id)
     episodes = []
     for i in indices:
-        r = run_expert_episode(env, expert, states[i], max_steps=max_steps, settle_steps=settle)
+        try:
+            r = run_expert_episode(env, expert, states[i], max_steps=max_steps, settle_steps=settle)
+        except Exception as err:  # an expert bug fails its episode, not the whole benchmark
+            print(f"  task {task_id} init {i}: ERROR {type(err).__name__}: {err}", flush=True)
+            r = EpisodeResult(success=False, held_success=False, length=0, total_steps=0, seconds=0.0)
         episodes.append({"init": i, **r.__dict__})
         print(
             f"  task {task_id} init {i:2d}: success={r.success} held={r.held_success} "

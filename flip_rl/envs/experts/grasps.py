@@ -75,18 +75,21 @@ def mug_body_and_handle(scene: Scene, name: str) -> tuple[np.ndarray, float, np.
     return centre, narrow_half, handle_dir
 
 
-def mug_rim_grasp(scene: Scene, name: str, depth: float = 0.03, prefer: np.ndarray | None = None) -> Grasp:
-    """Grasp a mug's wall, fingers straddling it, on the side perpendicular to the handle.
-
-    ``prefer``: a world xy direction; the rim side whose direction is closest to it is chosen
-    (default: the side facing the robot base, -x).
-    """
+def mug_rim_grasp(scene: Scene, name: str, depth: float = 0.03) -> Grasp:
+    """Grasp a mug's wall opposite its handle, fingers straddling the wall and closing along the
+    handle axis (the open gripper is narrower than the cup; the palm then lies along the handle)."""
     box = scene.box(name)
     centre, radius, handle_dir = mug_body_and_handle(scene, name)
-    perp = np.array([-handle_dir[1], handle_dir[0]])
-    prefer = np.array([-1.0, 0.0]) if prefer is None else prefer
-    side = perp if np.dot(perp, prefer) >= 0 else -perp
-    wall = centre + side * (radius - 0.006)
+    wall = centre - handle_dir * (radius - 0.006)
     z = box.top - depth + GRIPPER.fingertip_below_eef
-    yaw = closing_yaw(float(np.arctan2(side[1], side[0])))
+    yaw = closing_yaw(float(np.arctan2(handle_dir[1], handle_dir[0])))
     return Grasp(pos=np.array([wall[0], wall[1], z]), yaw=yaw, width=GRIPPER.max_opening)
+
+
+def bowl_rim_grasp(scene: Scene, name: str, depth: float = 0.02) -> Grasp:
+    """Grasp a round container wider than the gripper by its wall on the side facing the robot (-x)."""
+    box = scene.box(name)
+    (_, radius), _ = box.horizontal_axes()
+    wall = box.center[:2] + np.array([-(radius - 0.006), 0.0])
+    z = box.top - depth + GRIPPER.fingertip_below_eef
+    return Grasp(pos=np.array([wall[0], wall[1], z]), yaw=closing_yaw(np.pi), width=GRIPPER.max_opening)

@@ -7,7 +7,7 @@ from functools import partial
 
 import numpy as np
 
-from flip_rl.envs.experts.grasps import box_grasp, mug_rim_grasp
+from flip_rl.envs.experts.grasps import bowl_rim_grasp, box_grasp, mug_rim_grasp
 from flip_rl.envs.experts.motion import Actions, Motion
 from flip_rl.envs.experts.pick_place import pick_and_place
 from flip_rl.envs.experts.placements import into_region, onto_object, onto_site
@@ -46,6 +46,9 @@ BASKET = "basket_1_contain_region"
 # grasped near the top, cans hang low: released with the palm above the basket rim they drop little
 CAN_GRASP = partial(box_grasp, depth=0.025)
 BOOK_GRASP = partial(box_grasp, avoid=False)
+# the moka pot (8.2 cm) is wider than the open gripper: grasped near its narrower top (a weak attempt)
+MOKA_GRASP = partial(box_grasp, depth=0.02)
+COOK = "flat_stove_1_cook_region"
 
 
 def _task_skills() -> dict[int, list[Skill]]:
@@ -70,6 +73,29 @@ def _task_skills() -> dict[int, list[Skill]]:
         6: [
             put_on("porcelain_mug_1", "plate_1", grasp=mug_rim_grasp),
             put_on_site("chocolate_pudding_1", "living_room_table_plate_right_region"),
+        ],
+        # Attempts without the articulation skills (stove knob, drawer, microwave door): the placement
+        # half only, so these tasks cannot succeed yet.
+        2: [put_on_site("moka_pot_1", COOK, grasp=MOKA_GRASP)],
+        3: [
+            put_in(
+                "akita_black_bowl_1",
+                "white_cabinet_1_bottom_region",
+                grasp=bowl_rim_grasp,
+                exclude=("white_cabinet_1", "wine_rack_1"),
+            )
+        ],
+        8: [
+            put_on_site("moka_pot_1", COOK, (0.0, -0.04), grasp=MOKA_GRASP),
+            put_on_site("moka_pot_2", COOK, (0.0, 0.04), grasp=MOKA_GRASP),
+        ],
+        9: [
+            put_in(
+                "white_yellow_mug_1",
+                "microwave_1_heating_region",
+                grasp=mug_rim_grasp,
+                exclude=("microwave_1",),
+            )
         ],
         7: [
             put_in("alphabet_soup_1", BASKET, (-0.03, 0.0), CAN_GRASP),
