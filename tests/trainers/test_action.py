@@ -46,7 +46,14 @@ def test_train_checkpoint_reload_evaluate(store, tmp_path: Path, variant: str, c
     cfg = load_config("tiny", SMALL + [f"action.variant={variant}", "annotate.horizon=4"])
     result = train(cfg, store, tmp_path / "run", progress=False)
     assert result["steps"] == 4 and result["last_loss"] is not None
-    assert {"ade_moving", "ltdr_moving", "ade_all", "ms_per_sample", "ade_all_best", "sample_spread_px"} <= set(result["val"])
+    assert {
+        "ade_moving",
+        "ltdr_moving",
+        "ade_all",
+        "ms_per_sample",
+        "ade_all_best",
+        "sample_spread_px",
+    } <= set(result["val"])
     assert (tmp_path / "run" / "logs").exists()
 
     module = load_action_module(tmp_path / "run")
