@@ -12,6 +12,7 @@ AutoencoderKL config dict>}``; :func:`load_autoencoder` rebuilds from it and loa
 from __future__ import annotations
 
 import dataclasses
+import json
 from pathlib import Path
 from typing import Any
 
@@ -30,6 +31,8 @@ from flip_rl.trainers.trainer import Trainer
 
 def open_store(store: Any, cfg: FlipConfig) -> Any:
     """A ClipStore from a path (opened for this config's history / flow horizon), or the store as given."""
+    if store is None:
+        raise InputError("--store: this command needs a clip store (held-out clips / training frames)")
     if isinstance(store, str | Path):
         from flip_rl.data.store import ClipStore
 
@@ -148,3 +151,41 @@ def load_autoencoder(ckpt: str | Path, device: str | torch.device = "cpu") -> La
     ae = LatentAutoencoder(acfg, int(conf["image_size"]), architecture=conf["architecture"] or None)
     load_checkpoint(path, {"ema": ae}, map_location="cpu")
     return ae.to(device).eval()
+
+
+def evaluate(
+    cfg: FlipConfig, store: Any, ckpt: str | Path, out_dir: str | Path | None = None, frames: int = 64
+) -> dict[str, Any]:
+    """Reconstruction PSNR / SSIM (uint8 frames) of ``frames`` held-out frames; ``out_dir``: a PNG (top:
+    originals, bottom: reconstructions) and ``metrics.json``."""
+    from flip_rl.metrics.video import ssim
+
+    store = open_store(store, cfg)
+    ae = load_autoencoder(ckpt)
+    x = sample_frames(store, frames, "val", torch.Generator().manual_seed(cfg.seed + 1))
+    recon = ae.decode_frames(ae.encode_frames(x))
+    out: dict[str, Any] = {
+        "kind": ae.kind,
+        "frames": frames,
+        "psnr": float(psnr(recon[:, None], x[:, None]).mean()),
+        "ssim": float(ssim(recon[:, None], x[:, None]).mean()),
+        "latent_shape": list(ae.latent_shape(ae.image_size)),
+        "shift": float(ae.shift),
+        "scale": float(ae.scale),
+        "ckpt": str(ckpt),
+    }
+    if out_dir is not None:
+        import cv2
+
+        from flip_rl.io import atomic_path, write_text_atomic
+
+        out_path = Path(out_dir)
+        out_path.mkdir(parents=True, exist_ok=True)
+        n = min(8, frames)
+        grid = torch.cat([torch.cat(list(x[:n]), dim=-1), torch.cat(list(recon[:n]), dim=-1)], dim=-2)
+        with atomic_path(out_path / "reconstructions.png") as tmp:
+            ok, buf = cv2.imencode(".png", cv2.cvtColor(grid.permute(1, 2, 0).numpy(), cv2.COLOR_RGB2BGR))
+            tmp.write_bytes(buf.tobytes())
+        write_text_atomic(out_path / "metrics.json", json.dumps(out, indent=2))
+        out["files"] = [str(out_path / "reconstructions.png"), str(out_path / "metrics.json")]
+    return out

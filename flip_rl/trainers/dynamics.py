@@ -243,7 +243,8 @@ def generate_and_score(
 
     Returns per-clip tensors and means: ``psnr``, ``ssim``, ``latent_l2`` of the generated clips;
     ``ae_psnr`` / ``ae_ssim`` of the autoencoder's reconstruction of the ground truth (the ceiling);
-    ``copy_psnr`` / ``copy_ssim`` of repeating the last history frame; ``seconds_per_clip``; and the
+    ``copy_psnr`` / ``copy_ssim`` of repeating the last history frame; ``seconds_per_clip`` (wall) and
+    ``cpu_seconds_per_clip`` (CPU time of this process) of the generation; and the
     ``pred`` / ``target`` / ``history`` uint8 clips (B×T×V×3×H×W).
     """
     module.eval()
@@ -253,7 +254,7 @@ def generate_and_score(
     target = batch.get(FUTURE_PIXELS)[:, :length]
     preds, pred_lat = [], []
     n = batch.batch_size[0]
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     for start in range(0, n, chunk):
         sub = (
             batch[start : start + chunk]
@@ -266,7 +267,7 @@ def generate_and_score(
         )
         preds.append(out.get(PRED_FUTURE_PIXELS))
         pred_lat.append(out.get(PRED_FUTURE_LATENTS))
-    seconds = time.perf_counter() - t0
+    seconds, cpu_seconds = time.perf_counter() - t0, time.process_time() - c0
     pred, pred_latents = torch.cat(preds), torch.cat(pred_lat)
     target_latents = ae.encode_frames(target)
     res: dict[str, Any] = video_metrics(pred, target, pred_latents, target_latents)
@@ -279,6 +280,7 @@ def generate_and_score(
         for k, v in m.items():
             res[f"{name}_{k}"] = v
     res["seconds_per_clip"] = seconds / n
+    res["cpu_seconds_per_clip"] = cpu_seconds / n
     res.update(pred=pred, target=target, history=history)
     return res
 

@@ -39,3 +39,20 @@ def test_pixel_autoencoder_needs_no_training(store, tmp_path):
 def test_sample_frames_draws_from_history_and_future(store):
     f = ae_trainer.sample_frames(store, 10, generator=torch.Generator().manual_seed(0))
     assert f.shape == (10, 3, 32, 32) and f.dtype == torch.uint8
+
+
+def test_evaluate_writes_reconstructions(store, tmp_path):
+    cfg = load_config("tiny", OVERRIDES + ["autoencoder.kind=pixel"])
+    ae_trainer.train(cfg, store, tmp_path / "ae", progress=False)
+    out = ae_trainer.evaluate(cfg, store, tmp_path / "ae" / "ckpt", out_dir=tmp_path / "eval", frames=8)
+    assert out["psnr"] > 40 and out["ssim"] > 0.99  # pixel kind: exact up to uint8 rounding
+    assert (tmp_path / "eval" / "reconstructions.png").stat().st_size > 0
+
+
+def test_no_store_is_a_clear_error(tmp_path):
+    import pytest as _pytest
+
+    from flip_rl.errors import InputError
+
+    with _pytest.raises(InputError, match="--store"):
+        ae_trainer.train(load_config("tiny", OVERRIDES), None, tmp_path)
