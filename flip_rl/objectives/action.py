@@ -38,6 +38,12 @@ def free_bits_kl(kl: torch.Tensor, free_bits: float) -> torch.Tensor:
     return per_dim.sum()
 
 
+def pair_weights(length: torch.Tensor, threshold_px: float, moving_weight: float) -> torch.Tensor:
+    """Per (point, step) loss weights, mean 1: moving pairs (true step >= threshold) count ``moving_weight``×."""
+    w = torch.where(length >= threshold_px, moving_weight, 1.0).to(length.dtype)
+    return w / w.mean()
+
+
 class FlowCVAELoss(LossModule):
     """Direction, scale, rebuilt-flow ADE, KL (weight, free bits) and auxiliary reconstruction terms.
 
@@ -50,6 +56,8 @@ class FlowCVAELoss(LossModule):
       loss_kl         KL(q(z | flow, ...) || N(0, I)), summed over z, batch-mean, free bits per dimension
       loss_aux_image  MSE of the history patches reconstructed from the decoder's image tokens ([-1, 1])
       loss_aux_flow   mean L1 error of the flow reconstructed by the auxiliary head (flow units)
+    The scale, ADE, coordinate and auxiliary-flow means weight moving (point, step) pairs ``moving_weight``
+    times the others (weights normalised to mean 1; 1 = plain means).
     Metrics: ``kl`` (nats), and the posterior reconstruction's ``ade_moving`` / ``ltdr_moving`` / ``ade_all``.
     """
 
@@ -73,16 +81,16 @@ class FlowCVAELoss(LossModule):
         pred = actor.flow_from_tokens(ctx, query_out)
 
         out: dict[str, torch.Tensor] = {}
+        delta = target[:, :, 1:] - target[:, :, :-1]
+        length = delta.norm(dim=-1)  # B×V×(L-1)×K
+        weight = pair_weights(length, cfg.moving_threshold_px, cfg.moving_weight)
         err = _smooth_norm(pred.points[:, :, 1:] - target[:, :, 1:]) / unit
-        out["loss_ade"] = cfg.ade_weight * err.mean()
+        out["loss_ade"] = cfg.ade_weight * (weight * err).mean()
         if actor.is_abs:
-            out["loss_coord"] = (
-                cfg.coord_weight * (pred.points[:, :, 1:] - target[:, :, 1:]).abs().mean() / unit
-            )
+            coord_err = (pred.points[:, :, 1:] - target[:, :, 1:]).abs().mean(-1) / unit
+            out["loss_coord"] = cfg.coord_weight * (weight * coord_err).mean()
         else:
-            delta = target[:, :, 1:] - target[:, :, :-1]
-            length = delta.norm(dim=-1)
-            out["loss_scale"] = cfg.scale_weight * (pred.scale - length).abs().mean() / unit
+            out["loss_scale"] = cfg.scale_weight * (weight * (pred.scale - length).abs()).mean() / unit
             moving = length > cfg.direction_min_px
             cos = (pred.direction * delta).sum(-1) / length.clamp_min(1e-6)
             n = moving.sum().clamp_min(1)
@@ -95,8 +103,8 @@ class FlowCVAELoss(LossModule):
         if "patches" in aux:
             out["loss_aux_image"] = cfg.aux_image_weight * F.mse_loss(aux["patches"], ctx.patches)
         if "points" in aux:
-            aux_err = (aux["points"][:, :, 1:] - target[:, :, 1:]).abs().mean() / unit
-            out["loss_aux_flow"] = cfg.aux_flow_weight * aux_err
+            aux_err = (aux["points"][:, :, 1:] - target[:, :, 1:]).abs().mean(-1) / unit
+            out["loss_aux_flow"] = cfg.aux_flow_weight * (weight * aux_err).mean()
 
         metrics = flow_metrics(pred.points.detach(), target, cfg.moving_threshold_px)
         out["kl"] = kl.sum(-1).mean().detach()

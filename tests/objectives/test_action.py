@@ -16,6 +16,7 @@ from flip_rl.objectives.action import (
     free_bits_kl,
     gaussian_kl,
     make_action_loss,
+    pair_weights,
 )
 
 torch.set_num_threads(1)
@@ -108,3 +109,10 @@ def test_cvae_overfits_one_batch() -> None:
     after = metrics()
     assert after["ade_all"] < 0.5, after
     assert after["ade_moving"] < 0.5 * before["ade_moving"], (before, after)
+
+
+def test_pair_weights_upweight_moving_pairs_with_mean_one() -> None:
+    length = torch.tensor([0.0, 0.5, 1.0, 3.0])
+    w = pair_weights(length, threshold_px=1.0, moving_weight=3.0)
+    torch.testing.assert_close(w, torch.tensor([0.5, 0.5, 1.5, 1.5]))
+    torch.testing.assert_close(pair_weights(length, 1.0, 1.0), torch.ones(4))
