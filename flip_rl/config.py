@@ -94,7 +94,8 @@ class AutoencoderConfig:
     kl_weight: float = 1e-6  # β of the KL term (recon is MSE on [-1, 1] pixels)
     scale_batches: int = 8  # batches of frames used to estimate the latent shift/scale (unit variance)
     val_batches: int = 2
-    train: TrainConfig = _train(steps=300, batch_size=16, lr=1e-3)
+    # short tiny runs: EMA 0.99 (0.999 would still weigh the random init by 0.999^300 ≈ 0.74)
+    train: TrainConfig = _train(steps=300, batch_size=16, lr=1e-3, ema_decay=0.99)
 
 
 @dataclass
@@ -174,7 +175,7 @@ class DynamicsConfig:
     cache_latents: bool = True  # encode every store frame once (CPU); False: encode each batch
     eval_clips: int = 16  # held-out clips of the eval
     eval_batch: int = 8
-    train: TrainConfig = _train(steps=400, batch_size=8, lr=3e-4)
+    train: TrainConfig = _train(steps=400, batch_size=8, lr=3e-4, ema_decay=0.99)
 
 
 # The paper's DiT sizes (DESIGN.md), as DynamicsConfig overrides (PRESETS["paper"] uses DiT-S).
@@ -272,6 +273,7 @@ class PlannerConfig:
     num_inference_steps: int = 10  # sampling steps of the dynamics module while planning
     sampler: str = "ddim"  # ddim | dpmsolver | ddpm (ancestral, as the official FLIP planner, 500 steps)
     seed: int = 0  # base of the per-candidate seeds (batched and loop planners draw identical noise)
+    lazy_decode: bool = True  # decode only the frames the value reads for all candidates, full clips of kept ones
     amp_dtype: str = "none"  # none | bf16 | fp16: autocast of the module calls (bf16 is for GPUs)
     compile: bool = False  # torch.compile the modules' networks
     max_plan_steps: int = 64  # long-horizon eval: cap on planning steps per demo
@@ -323,6 +325,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "layers_per_block": 2,
             "norm_num_groups": 32,
             "mid_attention": True,
+            "train": {"steps": 50000, "batch_size": 32, "lr": 1e-4, "ema_decay": 0.999},
         },
         # CVAE-B (DESIGN.md): enc 6 / dec 8 layers, hidden 768, 8 heads, patch 8, lr 5e-5.
         # CVAE-S / CVAE-L are in ACTION_SIZES; select one with e.g. action.hidden=384 ... overrides.
