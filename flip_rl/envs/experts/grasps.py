@@ -93,3 +93,19 @@ def bowl_rim_grasp(scene: Scene, name: str, depth: float = 0.02) -> Grasp:
     wall = box.center[:2] + np.array([-(radius - 0.006), 0.0])
     z = box.top - depth + GRIPPER.fingertip_below_eef
     return Grasp(pos=np.array([wall[0], wall[1], z]), yaw=closing_yaw(np.pi), width=GRIPPER.max_opening)
+
+
+def body_axis_grasp(scene: Scene, name: str, depth: float = 0.05) -> Grasp:
+    """Grasp a round-bodied object with a handle and a spout (a moka pot) around its body, at its body
+    origin (the body axis), fingers closing across the handle-spout axis, wide open.
+
+    The collision box is widened by the handle and spout along one axis; across the other the body
+    fits the open gripper.
+    """
+    box = scene.box(name)
+    (narrow_yaw, _), _ = box.horizontal_axes()
+    origin = scene.pos(name)
+    z = box.top - depth + GRIPPER.fingertip_below_eef
+    return Grasp(
+        pos=np.array([origin[0], origin[1], z]), yaw=closing_yaw(narrow_yaw), width=GRIPPER.max_opening
+    )

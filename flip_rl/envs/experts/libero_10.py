@@ -7,7 +7,8 @@ from functools import partial
 
 import numpy as np
 
-from flip_rl.envs.experts.grasps import bowl_rim_grasp, box_grasp, mug_rim_grasp
+from flip_rl.envs.experts.drawer import close_drawer
+from flip_rl.envs.experts.grasps import body_axis_grasp, bowl_rim_grasp, box_grasp, mug_rim_grasp
 from flip_rl.envs.experts.motion import Actions, Motion
 from flip_rl.envs.experts.pick_place import pick_and_place
 from flip_rl.envs.experts.placements import into_region, onto_object, onto_site
@@ -28,9 +29,21 @@ class SkillSequenceExpert(PlanExpert):
             yield from skill(self.motion)
 
 
-def put_in(name: str, region: str, offset_xy=(0.0, 0.0), grasp=box_grasp, exclude=()) -> Skill:
+def put_in(
+    name: str,
+    region: str,
+    offset_xy=(0.0, 0.0),
+    grasp=box_grasp,
+    exclude=(),
+    palm_above_rim: bool = True,
+    spread: tuple[float, float] | None = None,
+) -> Skill:
     off = np.asarray(offset_xy, dtype=np.float64)
-    return lambda m: pick_and_place(m, name, lambda s: into_region(s, region, off), grasp, exclude)
+
+    def placement(s):
+        return into_region(s, region, off, palm_above_rim=palm_above_rim, held=name, spread=spread)
+
+    return lambda m: pick_and_place(m, name, placement, grasp, exclude)
 
 
 def put_on(name: str, support: str, grasp=box_grasp, exclude=()) -> Skill:
@@ -43,21 +56,28 @@ def put_on_site(name: str, site: str, offset_xy=(0.0, 0.0), grasp=box_grasp, exc
 
 
 BASKET = "basket_1_contain_region"
+# two objects in the basket: the first towards one corner, the second as far from it as the fingers
+# (closing along y, inside the rim) allow
+FIRST_IN_BASKET = (-0.03, -0.018)
+BASKET_SPREAD = (0.032, 0.018)
 # grasped near the top, cans hang low: released with the palm above the basket rim they drop little
 CAN_GRASP = partial(box_grasp, depth=0.025)
 BOOK_GRASP = partial(box_grasp, avoid=False)
 # the moka pot (8.2 cm) is wider than the open gripper: grasped near its narrower top (a weak attempt)
-MOKA_GRASP = partial(box_grasp, depth=0.02)
+MOKA_GRASP = body_axis_grasp
 COOK = "flat_stove_1_cook_region"
 
 
 def _task_skills() -> dict[int, list[Skill]]:
     return {
         0: [
-            put_in("alphabet_soup_1", BASKET, (-0.03, 0.0), CAN_GRASP),
-            put_in("tomato_sauce_1", BASKET, (0.03, 0.0), CAN_GRASP),
+            put_in("alphabet_soup_1", BASKET, FIRST_IN_BASKET, CAN_GRASP),
+            put_in("tomato_sauce_1", BASKET, (0.03, 0.018), CAN_GRASP, spread=BASKET_SPREAD),
         ],
-        1: [put_in("cream_cheese_1", BASKET, (-0.03, 0.0)), put_in("butter_1", BASKET, (0.03, 0.0))],
+        1: [
+            put_in("cream_cheese_1", BASKET, FIRST_IN_BASKET),
+            put_in("butter_1", BASKET, (0.03, 0.018), spread=BASKET_SPREAD),
+        ],
         4: [
             put_on("porcelain_mug_1", "plate_1", grasp=mug_rim_grasp),
             put_on("white_yellow_mug_1", "plate_2", grasp=mug_rim_grasp),
@@ -81,13 +101,16 @@ def _task_skills() -> dict[int, list[Skill]]:
             put_in(
                 "akita_black_bowl_1",
                 "white_cabinet_1_bottom_region",
+                (0.0, -0.05),  # the drawer's exposed front part
                 grasp=bowl_rim_grasp,
                 exclude=("white_cabinet_1", "wine_rack_1"),
-            )
+                palm_above_rim=False,
+            ),
+            lambda m: close_drawer(m, "white_cabinet_1_bottom_level"),
         ],
         8: [
-            put_on_site("moka_pot_1", COOK, (0.0, -0.04), grasp=MOKA_GRASP),
-            put_on_site("moka_pot_2", COOK, (0.0, 0.04), grasp=MOKA_GRASP),
+            put_on_site("moka_pot_1", COOK, (-0.035, -0.055), grasp=MOKA_GRASP),
+            put_on_site("moka_pot_2", COOK, (0.035, 0.055), grasp=MOKA_GRASP),
         ],
         9: [
             put_in(
@@ -98,8 +121,8 @@ def _task_skills() -> dict[int, list[Skill]]:
             )
         ],
         7: [
-            put_in("alphabet_soup_1", BASKET, (-0.03, 0.0), CAN_GRASP),
-            put_in("cream_cheese_1", BASKET, (0.03, 0.0)),
+            put_in("alphabet_soup_1", BASKET, FIRST_IN_BASKET, CAN_GRASP),
+            put_in("cream_cheese_1", BASKET, (0.03, 0.018), spread=BASKET_SPREAD),
         ],
     }
 

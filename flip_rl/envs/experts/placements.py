@@ -32,16 +32,26 @@ RIM_CLEARANCE = 0.01
 
 
 def into_region(
-    scene: Scene, region: str, offset_xy: np.ndarray | None = None, palm_above_rim: bool = True
+    scene: Scene,
+    region: str,
+    offset_xy: np.ndarray | None = None,
+    palm_above_rim: bool = True,
+    held: str | None = None,
+    spread: tuple[float, float] | None = None,
 ) -> Placement:
     """Into a container region (basket, caddy compartment, drawer, microwave): centred, low, aligned.
 
     With ``palm_above_rim`` the object is released no lower than where the palm clears the top of
     the region's parent object (the palm is wider than a basket), so it may drop the last cm.
+    With ``spread`` (max |offset| in x, y, m) and ``held`` (the object being placed), the target is
+    moved, within that range, as far as possible from objects already in the region (as they lie now).
     """
     box = scene.region_box(region)
     total = np.abs(box.rotation @ box.half)  # LIBERO's in_box uses |R·size| as world half-extents
-    xy = box.center[:2] + (np.zeros(2) if offset_xy is None else offset_xy)
+    offset = np.zeros(2) if offset_xy is None else np.asarray(offset_xy, dtype=np.float64)
+    if spread is not None:
+        offset = _away_from_contents(scene, box.center, total, offset, held, np.asarray(spread))
+    xy = box.center[:2] + offset
     align = None
     if min(total[:2]) < 0.7 * max(total[:2]):
         align = 0.0 if total[0] < total[1] else np.pi / 2
@@ -65,3 +75,33 @@ def onto_site(scene: Scene, site: str, offset_xy: np.ndarray | None = None) -> P
     xy = box.center[:2] + (np.zeros(2) if offset_xy is None else offset_xy)
     top = float(box.center[2] + abs(box.half[2]))
     return Placement(origin_xy=xy, bottom_z=top + RELEASE_CLEARANCE)
+
+
+def _away_from_contents(
+    scene: Scene,
+    centre: np.ndarray,
+    total: np.ndarray,
+    wanted: np.ndarray,
+    held: str | None,
+    spread: np.ndarray,
+) -> np.ndarray:
+    """The offset within ±``spread`` farthest (xy) from the origins of objects inside the region."""
+    contents = []
+    for name in scene.objects():
+        if name == held:
+            continue
+        p = scene.pos(name)
+        if np.all(np.abs(p - centre) < total + np.array([0.0, 0.0, 0.01])):
+            contents.append(p[:2] - centre[:2])
+    if not contents:
+        return wanted
+    best, best_score = wanted, -np.inf
+    for dx in np.linspace(-spread[0], spread[0], 9):
+        for dy in np.linspace(-spread[1], spread[1], 5):
+            cand = np.array([dx, dy])
+            score = min(float(np.linalg.norm(cand - c)) for c in contents) - 0.2 * float(
+                np.linalg.norm(cand - wanted)
+            )
+            if score > best_score:
+                best, best_score = cand, score
+    return best
