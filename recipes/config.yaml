@@ -3,4 +3,5 @@
 # `preset` names a preset of flip_rl.config.PRESETS (tiny: 2-core CPU, minutes; paper: FLIP's settings, GPU).
 preset: tiny
 # the stages to run, in order; finished stages are skipped on a rerun (delete run_dir/stages/<stage>.json to redo)
-stages: [collect, annotate, train_autoencoder, train_action, train_dynamics, train_value, train_policy, plan, eval, report]
+stages: [collect, annotate, train_autoencoder, train_action, train_dynamics, train_value, train_policy,
+  evaluate_modules, plan, eval, report]

@@ -74,8 +74,99 @@ def stage_collect(run: Run) -> dict[str, Any]:
     return {"where": str(run.demos), "files": [str(f) for f in files]}
 
 
+def stage_annotate(run: Run) -> dict[str, Any]:
+    from flip_rl.annotate.pipeline import annotate_hdf5
+
+    cfg = run.cfg
+    report = annotate_hdf5([run.demos], run.store, cfg.annotate, cfg.data, image_size=cfg.env.image_size)
+    return {"where": str(run.store), **_plain(report)}
+
+
+def _train_stage(name: str) -> Callable[[Run], dict[str, Any]]:
+    def stage(run: Run) -> dict[str, Any]:
+        import importlib
+
+        trainer = importlib.import_module(f"flip_rl.trainers.{name}")
+        result = trainer.train(run.cfg, str(run.store), str(run.module_dir(name)))
+        result = {k: v for k, v in result.items() if k not in ("history", "config")}
+        return {"where": str(run.module_dir(name) / "ckpt"), **_plain(result)}
+
+    stage.__name__ = f"stage_train_{name}"
+    stage.__doc__ = f"Train the {name} module on the store (resumes from its last checkpoint)."
+    return stage
+
+
+def stage_evaluate_modules(run: Run) -> dict[str, Any]:
+    """Offline metrics of each trained module on held-out episodes (ADE/LTDR, PSNR/SSIM, value curves)."""
+    import importlib
+
+    out = {}
+    for name in ("action", "dynamics", "value", "policy"):
+        trainer = importlib.import_module(f"flip_rl.trainers.{name}")
+        mdir = run.module_dir(name)
+        out[name] = _plain(trainer.evaluate(run.cfg, str(run.store), str(mdir / "ckpt"), out_dir=str(mdir)))
+    return {"where": str(run.dir), **out}
+
+
+def stage_plan(run: Run) -> dict[str, Any]:
+    from flip_rl.data.store import ClipStore
+    from flip_rl.planners.factory import load_world_model
+    from flip_rl.planners.long_horizon import evaluate_long_horizon
+
+    cfg = run.cfg
+    store = ClipStore.open(run.store, history=cfg.data.history)
+    wm = load_world_model(run.dir, cfg.planner, cfg.device)
+    out = run.dir / "plan_eval"
+    results = evaluate_long_horizon(wm, store, cfg, cfg.eval.plan_episodes, out)
+    return {"where": str(out), "summary": _plain(results["summary"])}
+
+
+def stage_eval(run: Run) -> dict[str, Any]:
+    from flip_rl.collectors.closed_loop import evaluate_closed_loop
+
+    out = run.dir / "eval"
+    result = evaluate_closed_loop(run.cfg, run.module_dir("policy") / "ckpt", run.dir, out_dir=out)
+    return {"where": str(out), **_plain(result)}
+
+
+def stage_report(run: Run) -> dict[str, Any]:
+    from flip_rl.viz.report import write_report
+
+    path = write_report(run.dir)
+    return {"where": str(path)}
+
+
+def _plain(obj: Any) -> Any:
+    """Dataclasses / tensors / paths → JSON-able values."""
+    import dataclasses
+
+    import torch
+
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        return _plain(dataclasses.asdict(obj))
+    if isinstance(obj, dict):
+        return {str(k): _plain(v) for k, v in obj.items()}
+    if isinstance(obj, list | tuple):
+        return [_plain(v) for v in obj]
+    if isinstance(obj, torch.Tensor):
+        return obj.tolist()
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
 STAGES: dict[str, Callable[[Run], dict[str, Any]]] = {
     "collect": stage_collect,
+    "annotate": stage_annotate,
+    "train_autoencoder": _train_stage("autoencoder"),
+    "train_action": _train_stage("action"),
+    "train_dynamics": _train_stage("dynamics"),
+    "train_value": _train_stage("value"),
+    "train_policy": _train_stage("policy"),
+    "evaluate_modules": stage_evaluate_modules,
+    "plan": stage_plan,
+    "eval": stage_eval,
+    "report": stage_report,
 }
 ALL_STAGES = OmegaConf.load(RECIPE_CONFIG).stages
 

@@ -1,0 +1,28 @@
+import json
+
+from torchrl.record.loggers import get_logger
+
+from flip_rl.viz.report import read_scalar_logs, write_report
+
+
+def test_report_has_tables_curves_and_media(tmp_path):
+    (tmp_path / "stages").mkdir()
+    (tmp_path / "config.json").write_text(
+        json.dumps({"preset": "tiny", "env": {"tasks": [0], "image_size": 64}})
+    )
+    (tmp_path / "stages" / "train_action.json").write_text(
+        json.dumps({"where": "x", "seconds": 1.5, "steps": 7})
+    )
+    table = {"summary": {"flip": {"psnr": 20.5, "ssim": 0.7}, "flip_nv": {"psnr": 19.0, "ssim": 0.6}}}
+    (tmp_path / "stages" / "plan.json").write_text(json.dumps({"where": "p", **table}))
+    logger = get_logger("csv", logger_name=str(tmp_path / "action" / "logs"), experiment_name="action")
+    for i in range(5):
+        logger.log_scalar("train/loss", 1.0 / (i + 1), step=i)
+    (tmp_path / "plan_eval").mkdir()
+    (tmp_path / "plan_eval" / "ep0.mp4").write_bytes(b"\0")
+    assert read_scalar_logs(tmp_path / "action" / "logs")["action/train/loss"].shape == (5, 2)
+    text = write_report(tmp_path).read_text()
+    assert "| flip | 20.5 | 0.7 |" in text
+    assert "| steps | 7 |" in text
+    assert "![training curves](training_curves.png)" in text and (tmp_path / "training_curves.png").exists()
+    assert "plan_eval/ep0.mp4" in text
