@@ -76,9 +76,10 @@ def load_world_model(
         raise InputError(f"cannot load the dynamics module: {e}") from e
     ckpt_dir = Path(ckpt_dir)
     cfg = cfg if cfg is not None else PlannerConfig()
-    action = load_action_module(_module_dir(ckpt_dir, "action"), device)
-    dynamics = load_dynamics_module(_module_dir(ckpt_dir, "dynamics"), device)
-    value = load_value_module(_module_dir(ckpt_dir, "value"), device)
+    dirs = {name: _module_dir(ckpt_dir, name) for name in MODULE_NAMES}  # all present before loading any
+    action = load_action_module(dirs["action"], device)
+    dynamics = load_dynamics_module(dirs["dynamics"], device)
+    value = load_value_module(dirs["value"], device)
     return bundle(action, dynamics, value, cfg)
 
 
