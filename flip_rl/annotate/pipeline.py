@@ -48,12 +48,16 @@ class AnnotateReport:
         return self.frames / self.seconds if self.seconds > 0 else 0.0
 
 
+FAILURES_DIR = "failures"  # where `flip-rl collect` keeps failed expert episodes: not demos
+
+
 def hdf5_files(paths: Sequence[str | Path]) -> list[Path]:
-    """HDF5 files named directly or found (recursively, sorted) in folders."""
+    """HDF5 files named directly or found (recursively, sorted) in folders, skipping ``failures/`` folders."""
     out: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
-            out.extend(sorted(p.rglob("*.hdf5")) + sorted(p.rglob("*.h5")))
+            found = sorted(p.rglob("*.hdf5")) + sorted(p.rglob("*.h5"))
+            out.extend(f for f in found if FAILURES_DIR not in f.relative_to(p).parts[:-1])
         elif p.exists():
             out.append(p)
         else:

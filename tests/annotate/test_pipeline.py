@@ -59,6 +59,7 @@ def _write_demos(path, n: int = 3, size: int = 32) -> None:
 
 def test_hdf5_to_store_with_opencv_and_resume(tmp_path) -> None:
     _write_demos(tmp_path / "demos" / "task_demo.hdf5")
+    _write_demos(tmp_path / "demos" / "failures" / "task_failures.hdf5", n=1)  # collect's failures: skipped
     cfg = AnnotateConfig(grid=4, horizon=3, tracker="opencv")
     report = annotate_hdf5([tmp_path / "demos"], tmp_path / "store", cfg, DATA, progress=False)
     assert report.added == 3 and report.frames == 8 + 9 + 10 and not report.failed
@@ -111,3 +112,47 @@ def test_bad_annotate_inputs(tmp_path, capsys) -> None:
         annotate_video(tmp_path, "", tmp_path / "s", AnnotateConfig(tracker="opencv"), DATA)
     assert main(["annotate", "--hdf5", str(tmp_path / "missing"), "--out", str(tmp_path / "s")]) == 2
     assert "does not exist" in capsys.readouterr().err
+
+
+@pytest.mark.slow
+def test_sim_tracker_pipeline_on_a_real_scene(tmp_path) -> None:
+    """A short real LIBERO-10 task-0 demo (arm moving) → sim-annotated store, re-rendered at another size."""
+    from flip_rl.envs.libero_tasks import get_task, init_states
+    from flip_rl.envs.replay import StateRenderer
+
+    task = get_task("libero_10", 0)
+    r = StateRenderer("libero_10", 0, image_size=32)
+    env = r.raw_env
+    env.set_state(init_states("libero_10", 0)[0])
+    env.sim.forward()
+    states, actions = [], []
+    for _ in range(10):
+        a = np.zeros(7, np.float32)
+        a[0], a[2] = 0.8, -0.5
+        states.append(env.sim.get_state().flatten())
+        actions.append(a)
+        env.step(a)
+    states = np.array(states)
+    pixels = torch.from_numpy(np.ascontiguousarray(r.render_rgb(states).transpose(0, 1, 4, 2, 3)))
+    r.close()
+    rows = TensorDict(
+        {
+            S.PIXELS: pixels,
+            S.PROPRIO: torch.zeros(10, 15),
+            S.SIM_STATE: torch.from_numpy(states),
+            S.ACTION: torch.from_numpy(np.array(actions)),
+            S.SUCCESS: torch.arange(10) == 9,
+        },
+        batch_size=[10],
+    )
+    header = libero_header(
+        bddl_file=task.bddl_file, language=task.language, problem_name="libero", image_size=32, views=VIEWS
+    )
+    write_libero_hdf5(tmp_path / "d" / "t_demo.hdf5", [episode_from_rows(rows, views=VIEWS)], header)
+    cfg = AnnotateConfig(grid=4, horizon=4, tracker="sim")
+    rep = annotate_hdf5([tmp_path / "d"], tmp_path / "s", cfg, DATA, image_size=48, progress=False)
+    assert rep.added == 1
+    ep = ClipStore.open(tmp_path / "s").episode(0)
+    assert ep[S.PIXELS].shape == (10, 2, 3, 48, 48) and ep[S.FLOW_POINTS].shape == (10, 2, 4, 16, 2)
+    eye = ep[S.FLOW_POINTS][:6, 1]
+    assert (eye[:, -1] - eye[:, 0]).norm(dim=-1).mean() > 0.5  # the wrist camera moved, its tracks too
