@@ -119,7 +119,9 @@ class ActionConfig:
     scale_weight: float = 1.0  # L1 on per-step scales
     ade_weight: float = 1.0  # mean L2 error of the cumulatively rebuilt flow
     coord_weight: float = 1.0  # abs variant: L1 on the absolute coordinates
-    moving_weight: float = 1.0  # relative weight of moving (point, step) pairs in the flow terms (1 = plain)
+    # relative weight of moving (point, step) pairs in the flow terms (1 = plain means); tiny runs see few
+    # moving points per batch and otherwise learn to predict "static" first
+    moving_weight: float = 10.0
     kl_weight: float = 1e-3
     free_bits: float = 0.0  # nats per latent dimension below which KL is not penalised (0 = off)
     aux_image_weight: float = 1.0  # reconstruct history patches from the decoder's image tokens
@@ -337,6 +339,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "patch_size": 8,
             "latent_dim": 64,
             "point_freqs": 8,
+            "moving_weight": 1.0,
             "train": {"lr": 5e-5, "device": "cuda", "ema_decay": 0.999},
         },
         "dynamics": {

@@ -116,7 +116,8 @@ class FlowCVAELoss(LossModule):
 class FlowDiffusionLoss(LossModule):
     """Epsilon-prediction MSE on the scale/direction sample at a uniform random timestep, plus aux image.
 
-    Terms: ``loss_denoise`` (MSE, unweighted), ``loss_aux_image`` (``aux_image_weight`` × MSE of patches).
+    Terms: ``loss_denoise`` (MSE, moving (point, step) pairs weighted ``moving_weight``× as in
+    :class:`FlowCVAELoss`), ``loss_aux_image`` (``aux_image_weight`` × MSE of patches).
     """
 
     def __init__(self, actor: FlowDiffusion):
@@ -138,7 +139,9 @@ class FlowDiffusionLoss(LossModule):
         t = torch.randint(0, sched.config.num_train_timesteps, (b,), device=clean.device)
         noisy = sched.add_noise(clean, noise, t)
         eps, image_out = actor.denoise(ctx, noisy, t)
-        out = {"loss_denoise": F.mse_loss(eps, noise)}
+        length = (target[:, :, 1:] - target[:, :, :-1]).norm(dim=-1)
+        weight = pair_weights(length, cfg.moving_threshold_px, cfg.moving_weight)
+        out = {"loss_denoise": (weight * (eps - noise).square().mean(-1)).mean()}
         if cfg.aux_image_weight > 0:
             out["loss_aux_image"] = cfg.aux_image_weight * F.mse_loss(
                 actor.aux_image_head(image_out), ctx.patches
