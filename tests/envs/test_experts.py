@@ -154,3 +154,44 @@ def test_task_0_expert_succeeds_from_a_fixed_init_state():
 def test_required_task_experts_over_several_init_states(task_id):
     results = _episodes(task_id, [1, 2, 3, 4])
     assert sum(r.success for r in results) >= 3
+
+
+class _FakeScene:
+    """A basket region with one object already inside and one held above it (no simulator)."""
+
+    def __init__(self, inside_xy):
+        self._pos = {
+            "can_in": np.array([*inside_xy, 0.48]),
+            "can_held": np.array([0.0, 0.0, 0.70]),
+            "basket": np.array([0.0, 0.0, 0.40]),
+        }
+
+    def region_box(self, name):
+        return Box(center=np.array([0.0, 0.0, 0.50]), rotation=np.eye(3), half=np.array([0.06, 0.06, 0.07]))
+
+    def site_parent(self, name):
+        return "basket"
+
+    def objects(self):
+        return list(self._pos)
+
+    def pos(self, name):
+        return self._pos[name]
+
+    def box(self, name):
+        return Box(
+            center=self._pos[name] + [0, 0, 0.07], rotation=np.eye(3), half=np.array([0.08, 0.08, 0.07])
+        )
+
+
+def test_second_object_goes_away_from_the_first_as_it_lies():
+    from flip_rl.envs.experts.placements import into_region
+
+    scene = _FakeScene(inside_xy=(-0.01, 0.0))  # the first object rolled towards the centre
+    spread = (0.032, 0.018)
+    p = into_region(scene, "region", np.array([-0.03, 0.0]), held="can_held", spread=spread)
+    assert p.origin_xy[0] == pytest.approx(0.032)  # the far side, not the requested -x side
+    assert abs(p.origin_xy[1]) <= 0.018 + 1e-9
+    assert p.min_eef_z > p.bottom_z  # released with the palm above the basket's rim
+    alone = into_region(scene, "region", np.array([-0.03, 0.0]))  # no spread: exactly as requested
+    np.testing.assert_allclose(alone.origin_xy, [-0.03, 0.0])

@@ -85,7 +85,11 @@ def _away_from_contents(
     held: str | None,
     spread: np.ndarray,
 ) -> np.ndarray:
-    """The offset within ±``spread`` farthest (xy) from the origins of objects inside the region."""
+    """The offset within ±``spread`` farthest (xy) from the origins of objects inside the region.
+
+    A container whose body origin lies inside its own region (LIBERO's basket: origin on its floor)
+    counts as content too, so the target also keeps off the region's centre.
+    """
     contents = []
     for name in scene.objects():
         if name == held:
