@@ -138,7 +138,8 @@ class ActionConfig:
     eval_samples: int = 4  # N of the best-of-N metrics
     scale_init_units: float = 0.02  # per-step scale the CVAE head starts at (flow units; ~0.06 px at 64 px)
     # EMA 0.99: at a few hundred steps, 0.999 would still be mostly the initial weights
-    train: TrainConfig = _train(steps=400, batch_size=16, lr=3e-4, ema_decay=0.99)
+    # lr 1e-3: measured on synthetic clips, 300 steps reach moving ADE 3.4 px vs 5.2 px at 3e-4 (static 6.0)
+    train: TrainConfig = _train(steps=400, batch_size=16, lr=1e-3, ema_decay=0.99)
 
 
 # The paper's action-module sizes (DESIGN.md), as ActionConfig overrides: load_config("paper",
