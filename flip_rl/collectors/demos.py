@@ -114,6 +114,7 @@ def collect_task(
     expert_factory: ExpertFactory | None = None,
     env_kwargs: dict | None = None,
     progress: bool = True,
+    position: int = 0,
 ) -> dict[str, Any]:
     """Collect up to ``episodes`` successful demos of one task (module docstring). Returns a summary dict."""
     from torchrl.collectors import Collector
@@ -190,7 +191,9 @@ def collect_task(
         auto_register_policy_transforms=False,
     )
     policy.armed = True
-    bar = tqdm(total=need, desc=f"collect {task.name[:40]}", unit="demo", disable=not progress)
+    bar = tqdm(
+        total=need, desc=f"collect {task.name[:40]}", unit="demo", disable=not progress, position=position
+    )
     try:
         for traj in collector:
             summary["attempts"] += 1
@@ -244,25 +247,40 @@ def collect_demos(
     progress: bool = True,
     log: Callable[[str], None] = print,
 ) -> list[Path]:
-    """Collect demos for several tasks; returns the demo files (``<out>/<task>_demo.hdf5``)."""
-    if workers != 1:
-        log(f"note: --workers {workers} is not supported yet; collecting in one process")
+    """Collect demos for several tasks; returns the demo files (``<out>/<task>_demo.hdf5``).
+
+    ``workers > 1`` collects up to that many tasks at once, one process (and LIBERO env) per task.
+    """
+    if workers < 1:
+        raise InputError(f"--workers must be >= 1, got {workers}")
+    kwargs = dict(
+        image_size=image_size,
+        views=list(views),
+        init_state_offset=init_state_offset,
+        env_cfg=env_cfg,
+        collect_cfg=collect_cfg,
+        expert_factory=expert_factory,
+        env_kwargs=env_kwargs,
+        progress=progress,
+    )
+    tasks = [int(t) for t in tasks]
+    if workers > 1 and len(tasks) > 1:
+        import multiprocessing as mp
+        from concurrent.futures import ProcessPoolExecutor
+
+        # spawn: a forked child would inherit the parent's GL/MuJoCo state
+        with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=mp.get_context("spawn")) as pool:
+            futures = [
+                pool.submit(collect_task, suite, t, episodes, out, position=i, **kwargs)
+                for i, t in enumerate(tasks)
+            ]
+            summaries = [f.result() for f in futures]
+    else:
+        if workers > 1:
+            log("note: --workers > 1 parallelises over tasks; one task is collected in one process")
+        summaries = (collect_task(suite, t, episodes, out, **kwargs) for t in tasks)
     files = []
-    for task_id in tasks:
-        s = collect_task(
-            suite,
-            int(task_id),
-            episodes,
-            out,
-            image_size=image_size,
-            views=views,
-            init_state_offset=init_state_offset,
-            env_cfg=env_cfg,
-            collect_cfg=collect_cfg,
-            expert_factory=expert_factory,
-            env_kwargs=env_kwargs,
-            progress=progress,
-        )
+    for s in summaries:
         log(
             f"{s['file']}: {s['had'] + s['added']} demos ({s['added']} new, {s['failures']} failures kept in "
             f"failures/, {s['attempts']} attempts)"

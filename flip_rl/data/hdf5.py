@@ -440,7 +440,8 @@ def load_episodes(
 
     ``rows`` is a TensorDict[T] of schema rows (module docstring). With ``image_size``/``views`` other than
     the file's, frames are re-rendered by replaying ``states`` through a :class:`StateRenderer`
-    (``renderers``: an optional dict cache of renderers, shared across calls). ``meta`` has ``file``,
+    (``renderers``: an optional dict cache of renderers keyed by (BDDL file name, views), shared across
+    calls). ``meta`` has ``file``,
     ``demo``, ``demo_index``, ``language_instruction``, ``bddl_file_name``, ``env_args``, ``problem_info``,
     ``suite``, ``task_id``, ``task_name``, ``num_samples``, ``image_size``, ``views``, ``success``,
     ``rerendered`` and the demo's own attrs (except ``model_file``).
@@ -457,12 +458,13 @@ def load_episodes(
         from flip_rl.envs.replay import StateRenderer
 
         cache = renderers if renderers is not None else {}
-        ckey = (Path(summary.bddl_file_name).name, want_size, tuple(want_views))
+        ckey = (Path(summary.bddl_file_name).name, tuple(want_views))
         if ckey not in cache:
             cache[ckey] = StateRenderer.from_env_args(
                 summary.bddl_file_name, summary.env_args, image_size=want_size, views=want_views
             )
         renderer = cache[ckey]
+        renderer.set_image_size(want_size)  # one renderer (scene + GL context) serves every size
     task = _task_of(summary.bddl_file_name)
     language = summary.language_instruction
     demos = summary.demos if max_episodes is None else summary.demos[: int(max_episodes)]

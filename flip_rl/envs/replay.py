@@ -103,6 +103,12 @@ class StateRenderer:
             views = tuple(env_kwargs.get("camera_names", DEFAULT_VIEWS))
         return cls(None, None, image_size=image_size, views=views, bddl_file=bddl_file_name, **kwargs)
 
+    def set_image_size(self, image_size: int) -> None:
+        """Render at another size from now on (same scene and GL context; ``camera()``'s K follows)."""
+        if int(image_size) <= 0:
+            raise InputError(f"image_size must be a positive int, got {image_size!r}")
+        self.image_size = int(image_size)
+
     # -- state --------------------------------------------------------------------------------------
 
     @property

@@ -25,15 +25,17 @@ def _renderer(size):
     return StateRenderer("libero_10", 0, image_size=size, views=VIEWS)
 
 
-@pytest.fixture(scope="module")
-def renderers():
-    cache = {}
-    task = get_task("libero_10", 0)
-    for size in (BIG, SMALL):
-        cache[(Path(task.bddl_file).name, size, VIEWS)] = _renderer(size)
-    yield cache
-    for r in cache.values():
-        r.close()
+@pytest.fixture
+def renderers(renderer):
+    """A load_episodes renderer cache holding the shared session renderer (tests/conftest.py)."""
+    assert renderer.views == VIEWS
+    return {(Path(get_task("libero_10", 0).bddl_file).name, VIEWS): renderer}
+
+
+def _frames(renderers, size, states):
+    (r,) = renderers.values()
+    r.set_image_size(size)
+    return r.render_rgb(states)
 
 
 def _write(path, states, frames, size):
@@ -57,20 +59,16 @@ def _write(path, states, frames, size):
     write_libero_hdf5(path, [episode_from_rows(rows, views=VIEWS)], header)
 
 
-def _cached(renderers, size):
-    return next(r for (_, s, _), r in renderers.items() if s == size)
-
-
 def test_rerender_down_and_back_up(tmp_path, renderers):
     states = init_states("libero_10", 0)[:3]
-    big = _cached(renderers, BIG).render_rgb(states)
+    big = _frames(renderers, BIG, states)
     src = tmp_path / "big.hdf5"
     _write(src, states, big, BIG)
 
     ((meta, rows),) = load_episodes(src, image_size=SMALL, renderers=renderers)
     assert meta["rerendered"] and rows[PIXELS].shape == (3, 2, 3, SMALL, SMALL)
     np.testing.assert_array_equal(
-        rows[PIXELS].permute(0, 1, 3, 4, 2).numpy(), _cached(renderers, SMALL).render_rgb(states)
+        rows[PIXELS].permute(0, 1, 3, 4, 2).numpy(), _frames(renderers, SMALL, states)
     )
     small = tmp_path / "small.hdf5"
     _write(small, rows[SIM_STATE].numpy(), rows[PIXELS].permute(0, 1, 3, 4, 2).numpy(), SMALL)
@@ -92,7 +90,7 @@ def test_state_size_mismatch_is_named(tmp_path, renderers):
 
 def test_cli_import_reports_bad_files_and_imports_the_rest(tmp_path, renderers, capsys):
     states = init_states("libero_10", 0)[:2]
-    frames = _cached(renderers, BIG).render_rgb(states)
+    frames = _frames(renderers, BIG, states)
     good = tmp_path / "in" / "good.hdf5"
     good.parent.mkdir()
     _write(good, states, frames, BIG)

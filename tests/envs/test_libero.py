@@ -39,14 +39,21 @@ def test_check_env_specs(pixel_env):
 
 
 def test_fixed_init_state_settling_and_antialias(pixel_env):
-    a = pixel_env.reset()["obs", "sim_state"]
-    b = pixel_env.reset()["obs", "sim_state"]  # LIBERO rebuilds the simulator and its render context
-    torch.testing.assert_close(a, b)  # fixed init state 1, deterministic settling
-    assert pixel_env.current_init_state_id == 1
-    assert pixel_env.sim.model.vis.quality.offsamples == 0
+    robosuite_env = pixel_env.raw_env.env
+    robosuite_env.hard_reset = True  # LIBERO's default: every reset rebuilds the simulator and its renderer
+    try:
+        a = pixel_env.reset()["obs", "sim_state"]
+        sim_a = pixel_env.sim
+        b = pixel_env.reset()["obs", "sim_state"]
+    finally:
+        robosuite_env.hard_reset = False
+    assert pixel_env.sim is not sim_a  # rebuilt ...
+    assert pixel_env.sim.model.vis.quality.offsamples == 0  # ... and anti-aliasing is off again
     assert pixel_env.sim._render_context_offscreen.con.offSamples == 0
+    torch.testing.assert_close(a, b, rtol=0, atol=0)  # fixed init state 1, deterministic settling
+    assert pixel_env.current_init_state_id == 1
     init = init_states("libero_10", 0)[1]
-    dt = pixel_env.raw_env.env.control_timestep
+    dt = robosuite_env.control_timestep
     assert a[0].item() == pytest.approx(init[0] + 20 * dt)  # 20 settle steps, not recorded
     pixel_env.set_init_state_id(2)
     try:
@@ -68,7 +75,9 @@ def test_replaying_states_reproduces_frames(pixel_env, renderer):
 
 
 def test_no_camera_env():
-    env = make_libero_env("libero_10", 0, views=(), init_state_id=0, max_episode_steps=5)
+    env = make_libero_env(
+        "libero_10", 0, views=(), init_state_id=0, max_episode_steps=5, env_kwargs={"hard_reset": False}
+    )
     try:
         td = env.reset()
         assert ("obs", "pixels") not in td.keys(True)
