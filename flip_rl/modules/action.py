@@ -100,6 +100,11 @@ def flow_unit_px(image_hw: tuple[int, int], flow_gain: float) -> float:
     return min(image_hw) / (2.0 * flow_gain)
 
 
+def reparameterize(mu: torch.Tensor, logvar: torch.Tensor) -> torch.Tensor:
+    """z = mu + std · eps with std = exp(logvar / 2) (the official FLIP code squares this once too often)."""
+    return mu + torch.exp(0.5 * logvar) * torch.randn_like(mu)
+
+
 def rebuild_flow(grid: torch.Tensor, scale: torch.Tensor, direction: torch.Tensor) -> torch.Tensor:
     """Cumulative flow from the query points: grid B×V×K×2, scale B×V×S×K, direction B×V×S×K×2 → B×V×(S+1)×K×2."""
     deltas = scale.unsqueeze(-1) * direction

@@ -16,7 +16,7 @@ from torchrl.objectives import LossModule
 from flip_rl.data.schema import FLOW_POINTS
 from flip_rl.errors import InputError
 from flip_rl.metrics.flow import flow_metrics
-from flip_rl.modules.action import FlowCVAE, check_action_inputs, flow_unit_px
+from flip_rl.modules.action import FlowCVAE, check_action_inputs, flow_unit_px, reparameterize
 from flip_rl.modules.action_diffusion import FlowDiffusion, flow_to_sample
 
 
@@ -76,7 +76,7 @@ class FlowCVAELoss(LossModule):
         unit = flow_unit_px(ctx.image_hw, cfg.flow_gain)
 
         mu, logvar = actor.posterior(ctx, target)
-        z = mu + torch.exp(0.5 * logvar) * torch.randn_like(mu)  # std = exp(logvar / 2), not exp(logvar)
+        z = reparameterize(mu, logvar)
         query_out, image_out = actor.decode_tokens(ctx, z)
         pred = actor.flow_from_tokens(ctx, query_out)
 

@@ -16,6 +16,7 @@ from flip_rl.modules.action import (
     FlowCVAE,
     make_action_module,
     rebuild_flow,
+    reparameterize,
     scale_direction_from_points,
 )
 from flip_rl.modules.action_diffusion import flow_to_sample, sample_to_flow
@@ -127,3 +128,11 @@ def test_diffusion_sample_round_trip() -> None:
     sample = flow_to_sample(points, unit_px=1.6, min_px=1e-3)
     rebuilt = sample_to_flow(sample, points[:, :, 0], unit_px=1.6).points
     torch.testing.assert_close(rebuilt, points, atol=1e-4, rtol=0)
+
+
+def test_reparameterize_uses_std_exp_half_logvar() -> None:
+    torch.manual_seed(0)
+    mu, logvar = torch.full((20000, 2), 3.0), torch.full((20000, 2), 2 * torch.log(torch.tensor(0.5)))
+    z = reparameterize(mu, logvar)
+    assert abs(z.mean().item() - 3.0) < 0.02
+    assert abs(z.std().item() - 0.5) < 0.02  # exp(logvar) would give 0.25
