@@ -147,7 +147,8 @@ class ActionConfig:
 ACTION_SIZES: dict[str, dict[str, Any]] = {
     "S": {"enc_layers": 4, "dec_layers": 6, "hidden": 384, "heads": 4, "patch_size": 8, "train.lr": 1e-4},
     "B": {"enc_layers": 6, "dec_layers": 8, "hidden": 768, "heads": 8, "patch_size": 8, "train.lr": 5e-5},
-    "L": {"enc_layers": 8, "dec_layers": 12, "hidden": 1024, "heads": 12, "patch_size": 8, "train.lr": 1e-5},
+    # The paper lists CVAE-L with 12 heads, which does not divide 1024: 16 heads of 64 here (as DiT-L).
+    "L": {"enc_layers": 8, "dec_layers": 12, "hidden": 1024, "heads": 16, "patch_size": 8, "train.lr": 1e-5},
 }
 
 
