@@ -136,3 +136,16 @@ def test_reparameterize_uses_std_exp_half_logvar() -> None:
     z = reparameterize(mu, logvar)
     assert abs(z.mean().item() - 3.0) < 0.02
     assert abs(z.std().item() - 0.5) < 0.02  # exp(logvar) would give 0.25
+
+
+def test_paper_sizes_are_valid_configs() -> None:
+    from flip_rl.config import ACTION_SIZES, load_config
+
+    paper = load_config("paper")
+    assert (paper.action.hidden, paper.action.enc_layers, paper.action.dec_layers) == (768, 6, 8)
+    for overrides in ACTION_SIZES.values():
+        cfg = load_config("paper", [f"action.{k}={v}" for k, v in overrides.items()]).action
+        assert cfg.hidden % cfg.heads == 0
+    small = load_config("paper", [f"action.{k}={v}" for k, v in ACTION_SIZES["S"].items()])
+    module = make_action_module(small.action, ActionShapes(small.data.history, small.annotate.horizon, 2, E))
+    assert 10e6 < sum(p.numel() for p in module.parameters()) < 40e6
