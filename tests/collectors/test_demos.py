@@ -113,3 +113,17 @@ def test_collect_writes_successes_and_failures_and_resumes(tmp_path, fake_succes
     before = demo.stat().st_mtime_ns
     collect_demos("libero_10", [0], 3, out=tmp_path, **kwargs)
     assert demo.stat().st_mtime_ns == before
+
+
+@pytest.mark.slow
+def test_real_expert_collects_a_successful_demo(tmp_path):
+    """`flip-rl collect` end to end with the task-0 scripted expert (one episode, 32 px)."""
+    from flip_rl.cli import main
+
+    assert (
+        main(["collect", "--task", "0", "--episodes", "1", "--image-size", "32", "--out", str(tmp_path)]) == 0
+    )
+    s = validate_libero_hdf5(tmp_path / f"{TASK}_demo.hdf5")
+    assert len(s.demos) == 1 and s.image_size == 32
+    meta, rows = next(load_episodes(tmp_path / f"{TASK}_demo.hdf5"))
+    assert meta["success"] and bool(rows["success"][-1]) and meta["init_state_id"] == 0
