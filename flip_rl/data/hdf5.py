@@ -56,7 +56,7 @@ class HDF5FormatError(InputError):
     ):
         self.file, self.demo, self.key = str(file), demo, key
         where = "".join([f" episode {demo}" if demo else "", f" key {key!r}" if key else ""])
-        super().__init__(f"{self.file}:{where}: {message}")
+        super().__init__(f"{self.file}:{where}: {message}" if where else f"{self.file}: {message}")
 
 
 def obs_key(view: str) -> str:
