@@ -221,6 +221,7 @@ class ValueConfig:
     nce_temperature: float = 0.1  # softmax temperature of the InfoNCE logits (cosines)
     # sub-trajectory sampling
     random_start: bool = False  # False: start = first frame (LIV on robot demos); True: uniform start (VIP)
+    step_stride: int = 1  # frames per LIV step: the "adjacent" pair is (s_i, s_i+step_stride)
     aug_shift: int = 4  # random shift augmentation in pixels, the same for a whole sub-trajectory (0 = off)
     cache_episodes: int = 256  # episodes whose pixels the sampler keeps in memory
     # evaluation

@@ -1,11 +1,11 @@
 """LIV sub-trajectory samples from a clip store's episodes: (start, s_t, s_t+1, goal) states and the language.
 
 A state at step i of an episode is the clip of the ``clip_length`` frames ending at i (frames before 0 are
-frame 0). One sample of the batch (``B`` = batch size, ``c`` = clip length, one camera view)::
+frame 0). One LIV step is ``k = step_stride`` frames (the adjacent pair is s_i, s_i+k). One sample of the batch (``B`` = batch size, ``c`` = clip length, one camera view)::
 
     ("liv", "start")     B×c×3×H×W uint8     state at the sub-trajectory start (step 0, or uniform with random_start)
     ("liv", "goal")      B×c×3×H×W uint8     state at the last step of the episode (what the language describes)
-    ("liv", "pair")      B×(c+1)×3×H×W uint8 frames i-c+1 .. i+1: state s_i = pair[:, :c], s_i+1 = pair[:, 1:]
+    ("liv", "pair")      B×(c+k)×3×H×W uint8 frames i-c+1 .. i+k: state s_i = pair[:, :c], s_i+k = pair[:, k:]
     "language_embedding" B×E float32
     "task_index"         B int64
     ("liv", "episode")   B int64, ("liv", "step") B int64 (i)
@@ -108,20 +108,20 @@ class LIVSubtrajectorySampler:
 
     def sample(self, batch_size: int, rank: int = 0) -> TensorDict:
         """A batch of ``batch_size`` sub-trajectories (``rank`` is accepted for DDP and unused)."""
-        g, c = self.generator, self.clip_length
+        g, c, k = self.generator, self.clip_length, self.cfg.step_stride
         pick = torch.randint(len(self.episodes), (batch_size,), generator=g)
         starts, goals, pairs, tasks, eids, steps = [], [], [], [], [], []
-        for k in pick.tolist():
-            eid = self.episodes[k]
+        for e in pick.tolist():
+            eid = self.episodes[e]
             n = self.lengths[eid]
             frames = self.frames(eid)
             start = int(torch.randint(n - 1, (1,), generator=g)) if self.cfg.random_start else 0
-            i = int(torch.randint(start, n - 1, (1,), generator=g))  # s_i, s_i+1 with i+1 <= n-1
+            i = int(torch.randint(start, max(start + 1, n - k), (1,), generator=g))  # i + k <= n - 1
             idx = torch.cat(
                 [
                     clip_indices(torch.tensor(start), c),
                     clip_indices(torch.tensor(n - 1), c),
-                    clip_indices(torch.tensor(i + 1), c + 1),
+                    clip_indices(torch.tensor(i + k), c + k).clamp(max=n - 1),
                 ]
             )
             clip = frames[idx]

@@ -1,7 +1,7 @@
 """LIVLoss: LIV's objective over sub-trajectories whose states are clips (FLIP's change; clip length 1 = LIV).
 
 With ``V(s; g) = cos(psi_I(s), g) / (1 - gamma)`` and reward -1 for every non-goal step, the VIP term for a
-goal latent ``g`` over a batch of (start s_0, adjacent s_i, s_i+1) states is::
+goal latent ``g`` over a batch of (start s_0, adjacent s_i, s_i+1) states is (one step = ``step_stride`` frames)::
 
     L_VIP(g) = (1 - gamma) · mean(-V(s_0; g)) + log mean exp( -(r + gamma · V(s_i+1; g) - V(s_i; g)) )
 
@@ -111,7 +111,10 @@ class LIVLoss(LossModule):
             raise InputError(f"ValueConfig.nce_temperature={cfg.nce_temperature}: expected > 0")
         if cfg.image_weight == 0 and cfg.language_weight == 0 and cfg.nce_weight == 0:
             raise InputError("ValueConfig: image_weight, language_weight and nce_weight are all 0")
+        if cfg.step_stride < 1:
+            raise InputError(f"ValueConfig.step_stride={cfg.step_stride}: expected >= 1")
         self.gamma = float(cfg.gamma)
+        self.step_stride = int(cfg.step_stride)
         self.image_weight = float(cfg.image_weight)
         self.language_weight = float(cfg.language_weight)
         self.nce_weight = float(cfg.nce_weight)
@@ -129,15 +132,16 @@ class LIVLoss(LossModule):
         start = tensordict.get(keys.start)
         goal = tensordict.get(keys.goal)
         pair = tensordict.get(keys.pair)
-        c = self.network.clip_length
-        if start.shape[1] != c or goal.shape[1] != c or pair.shape[1] != c + 1:
+        c, k = self.network.clip_length, self.step_stride
+        if start.shape[1] != c or goal.shape[1] != c or pair.shape[1] != c + k:
             raise InputError(
-                f"LIVLoss: expected start/goal clips of {c} frames and a pair of {c + 1} "
-                f"(ValueConfig.clip_length={c}), got {start.shape[1]}, {goal.shape[1]}, {pair.shape[1]}"
+                f"LIVLoss: expected start/goal clips of {c} frames and a pair of {c + k} "
+                f"(ValueConfig.clip_length={c}, step_stride={k}), got {start.shape[1]}, {goal.shape[1]}, "
+                f"{pair.shape[1]}"
             )
-        frames = torch.cat([start, goal, pair], dim=1)  # B×(3c+1)×3×H×W
+        frames = torch.cat([start, goal, pair], dim=1)  # B×(3c+k)×3×H×W
         ar = torch.arange(c)
-        e0, eg, es, en = self.network.encode_clip_set(frames, [ar, c + ar, 2 * c + ar, 2 * c + 1 + ar])
+        e0, eg, es, en = self.network.encode_clip_set(frames, [ar, c + ar, 2 * c + ar, 2 * c + k + ar])
         el = self.network.encode_language(tensordict.get(keys.language_embedding))
 
         out: dict[str, torch.Tensor] = {}

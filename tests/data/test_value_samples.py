@@ -96,3 +96,16 @@ def test_a_split_without_successes_is_a_clear_error():
         LIVSubtrajectorySampler(store, "val", ValueConfig())
     with pytest.raises(InputError, match="view"):
         LIVSubtrajectorySampler(store, "train", ValueConfig(view=2))
+
+
+def test_step_stride_spaces_the_pair_k_frames_apart():
+    store = make_toy_store(tasks=1, episodes_per_task=1, length=12, image_size=16)
+    cfg = ValueConfig(clip_length=2, step_stride=3, aug_shift=0)
+    batch = LIVSubtrajectorySampler(store, "train", cfg).sample(16)
+    assert batch[PAIR].shape[1] == 5  # frames i-1 .. i+3
+    pix = store.episode(0)["obs", "pixels"][:, 0]
+    for k in range(16):
+        i = int(batch[SAMPLE_STEP][k])
+        assert i + 3 <= pix.shape[0] - 1
+        assert torch.equal(batch[PAIR][k, :2], pix[clip_indices(torch.tensor(i), 2)])
+        assert torch.equal(batch[PAIR][k, 3:], pix[clip_indices(torch.tensor(i + 3), 2)])

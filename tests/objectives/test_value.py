@@ -119,3 +119,12 @@ def test_loss_decreases_on_a_tiny_store(store):
     with torch.no_grad():
         after = float(total(fixed))
     assert after < 0.5 * before
+
+
+def test_step_stride_is_read_by_the_loss(store):
+    cfg = small_cfg(clip_length=2, step_stride=3)
+    out = LIVLoss(LIVValue(cfg, 32, 16), cfg)(LIVSubtrajectorySampler(store, "train", cfg).sample(4))
+    assert torch.isfinite(out["loss_vip_image"])
+    with pytest.raises(InputError, match="step_stride=1"):
+        other = small_cfg(clip_length=2)
+        LIVLoss(LIVValue(other, 32, 16), other)(LIVSubtrajectorySampler(store, "train", cfg).sample(4))
