@@ -56,7 +56,12 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--synthetic", action="store_true", help="use write_synthetic_store instead of --store")
     p.add_argument("--run-dir", default="/tmp/flip_bench_dynamics")
     p.add_argument("--out", default="benchmarks/results/dynamics.md")
-    p.add_argument("--variants", nargs="+", default=["flip", "sc", "noflow"])
+    p.add_argument(
+        "--variants",
+        nargs="+",
+        default=["flip", "sc", "noflow"],
+        help="rows: a variant, optionally with dynamics overrides of that row (flip@residual=false)",
+    )
     p.add_argument("--ddim-steps", type=int, nargs="+", default=[5, 10, 25, 50])
     p.add_argument(
         "--threads",
@@ -110,10 +115,16 @@ def main(argv: list[str] | None = None) -> int:
     # -- variants ------------------------------------------------------------------------------------
     trained = {}
     for variant in args.variants:
-        cfg.dynamics.variant = variant
-        cfg.dynamics.autoencoder_ckpt = str(run / "autoencoder")
+        # "flip" or "flip@residual=false,lr=..": the variant plus dynamics.* overrides of this row only
+        name, _, extra = variant.partition("@")
+        vcfg = load_config(
+            "tiny",
+            args.overrides
+            + [f"dynamics.variant={name}", f"dynamics.autoencoder_ckpt={run / 'autoencoder'}"]
+            + [f"dynamics.{kv}" for kv in extra.split(",") if kv],
+        )
         t0 = time.perf_counter()
-        s = dyn_trainer.train(cfg, store, run / f"dynamics_{variant}", progress=False)
+        s = dyn_trainer.train(vcfg, store, run / f"dynamics_{variant}", progress=False)
         trained[variant] = {
             "seconds": time.perf_counter() - t0,
             "first": s["first_loss"],
@@ -148,6 +159,7 @@ def main(argv: list[str] | None = None) -> int:
 
     # -- DDIM steps vs quality and time (flip) -------------------------------------------------------
     sweep_variant = "flip" if "flip" in modules else args.variants[0]
+    d = load_config("tiny", args.overrides).dynamics
     sweep = []
     for steps in args.ddim_steps:
         res = dyn_trainer.generate_and_score(
@@ -160,7 +172,7 @@ def main(argv: list[str] | None = None) -> int:
         )
 
     cpu, wall = time.process_time() - cpu0, time.perf_counter() - wall0
-    d, a = cfg.dynamics, cfg.autoencoder
+    a = cfg.autoencoder
     ref = quality[args.variants[0]]
     lines = [
         "# Dynamics module benchmark (tiny preset, CPU)",
@@ -179,7 +191,8 @@ def main(argv: list[str] | None = None) -> int:
         f"reconstruction PSNR {ae_sum['val_psnr']:.2f} dB. DiT: d = {d.hidden}, {d.depth} blocks (spatial/temporal "
         f"alternating), {d.heads} heads, patch {d.patch_size}, {d.prediction_type}, {d.num_train_timesteps} train "
         f"timesteps ({d.beta_schedule}), {d.train.steps} steps × batch {d.train.batch_size} (× views), lr {d.train.lr}, "
-        f"EMA {d.train.ema_decay}, condition dropout {d.cond_drop_prob}.",
+        f"EMA {d.train.ema_decay}, condition dropout {d.cond_drop_prob}, residual {d.residual} "
+        "(rows with `@key=value` override those for that row).",
         "",
         f"## Quality on {batch.batch_size[0]} held-out clips (ground-truth flows, DDIM {steps0} steps, guidance 1)",
         "",

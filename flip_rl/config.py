@@ -165,6 +165,8 @@ class DynamicsConfig:
     point_freqs: int = 4  # Fourier frequencies of each flow point's coordinates
     max_views: int = 4  # size of the learned view-embedding table
     learn_sigma: bool = False  # DiT's learned (interpolated) variance, trained with the VLB term
+    # diffuse future latents minus the last history latent ("copy + change"); the sampler adds it back
+    residual: bool = False
     # diffusion
     num_train_timesteps: int = 1000
     beta_schedule: str = "squaredcos_cap_v2"
@@ -292,6 +294,7 @@ class EvalConfig:
     episodes_per_task: int = 2
     init_state_offset: int = 40  # evaluate on init states the demos did not use
     video: bool = True
+    plan_episodes: int = 2  # held-out demos of the long-horizon generation eval (`flip-rl plan`)
 
 
 @dataclass

@@ -374,7 +374,12 @@ class VideoGenerator(nn.Module):
             model_in = scheduler.scale_model_input(x, t)
             out = self._denoise(model_in, t, hist, lang, view, pts, vis, guidance_scale)
             x = scheduler.step(out, t, x).prev_sample
-        return unfold_views(x, self.views)
+        return unfold_views(self.finish_sample(x, hist), self.views)
+
+    def finish_sample(self, x: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
+        """Denoised diffusion variable (N×L×C×h×w, views folded) → future latents: adds the last history
+        latent back when ``cfg.residual`` (any sampler loop over :attr:`denoiser` must call this)."""
+        return x + history[:, -1:] if self.cfg.residual else x
 
     def forward(
         self,

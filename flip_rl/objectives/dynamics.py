@@ -2,7 +2,7 @@
 
 Per sample (views folded into the batch): the first L future frames are encoded to latents x0, a
 timestep t ~ U{0..T-1} and noise ε drawn, x_t = scheduler.add_noise(x0, ε, t); the history latents are
-passed clean. The network predicts ε, v or x0 (``prediction_type``); ``loss_diffusion`` is the MSE to
+passed clean. With ``residual`` the diffused x0 is the future latents minus the last history latent. The network predicts ε, v or x0 (``prediction_type``); ``loss_diffusion`` is the MSE to
 that target over the future latents only. With ``learn_sigma`` a DiT-style ``loss_vlb`` trains the
 interpolated log-variance (the mean is stopped). Flow and language are dropped together with
 probability ``cond_drop_prob`` for classifier-free guidance. Sampling lives on the module
@@ -147,6 +147,8 @@ class DynamicsLoss(LossModule):
         b, views = hist.shape[0], g.views
         x0 = fold_views(fut)
         hist = fold_views(hist)
+        if self.cfg.residual:
+            x0 = x0 - hist[:, -1:]
         n = x0.shape[0]
         device = x0.device
         t = torch.randint(0, self.cfg.num_train_timesteps, (n,), device=device)

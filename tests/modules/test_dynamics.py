@@ -203,3 +203,16 @@ def test_bad_inputs_raise_clear_errors():
         make("lvdm")
     with pytest.raises(InputError, match="patch_size"):
         make(patch_size=3)
+
+
+def test_residual_adds_the_last_history_latent_back():
+    """Same weights and noise: the residual model's sample is the absolute model's sample + the last history latent."""
+    absolute, residual = make(), make(residual=True)
+    randomise(absolute)
+    residual.load_state_dict(absolute.state_dict())
+    td = sample()
+    g = lambda: [torch.Generator().manual_seed(i) for i in range(3)]  # noqa: E731
+    a = absolute.generate(td.clone(), 3, generator=g())[PRED_FUTURE_LATENTS]
+    r = residual.generate(td.clone(), 3, generator=g())[PRED_FUTURE_LATENTS]
+    last = absolute.encode_history(td)[:, -1:]
+    assert torch.allclose(r, a + last, atol=1e-5) and not torch.allclose(r, a, atol=1e-2)

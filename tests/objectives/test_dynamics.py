@@ -106,3 +106,18 @@ def test_dit_overfits_a_tiny_batch():
         opt.step()
     after = quality()
     assert after > before + 8 and after > copy + 3, (before, after, copy)
+
+
+def test_residual_target_is_the_change_from_the_last_history_frame():
+    m, loss = make(residual=True)
+    td = sample()
+    g = m.generator
+    seen = []
+    orig = loss.noise_scheduler.add_noise
+    loss.noise_scheduler.add_noise = lambda x, n, t: seen.append(x.clone()) or orig(x, n, t)
+    loss(td)
+    hist = g.autoencoder.encode_frames(td["history", "pixels"])
+    fut = g.autoencoder.encode_frames(td[FUTURE_PIXELS][:, :L])
+    from flip_rl.modules.dynamics import fold_views
+
+    assert torch.allclose(seen[0], fold_views(fut) - fold_views(hist)[:, -1:], atol=1e-6)
