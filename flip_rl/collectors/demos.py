@@ -15,15 +15,14 @@ from __future__ import annotations
 
 import argparse
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 import h5py
-import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
-from torchrl.data.tensor_specs import Composite
+from tensordict.nn import TensorDictModule
 
 from flip_rl.config import CollectConfig, EnvConfig
 from flip_rl.data.hdf5 import append_libero_hdf5, demo_names, episode_from_rows, libero_header
@@ -34,39 +33,67 @@ from flip_rl.errors import InputError
 ExpertFactory = Callable[[str, int], ScriptedExpert]
 
 
-class ExpertPolicy(TensorDictModuleBase):
-    """A scripted expert as a TorchRL policy: writes ``"action"`` (7, float32) from the env's raw obs.
+class _Identity(torch.nn.Module):
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return x
 
-    The expert reads privileged state, so the policy holds the env (same process) and hands the expert
-    ``env.raw_env`` at each new episode and ``env.last_raw_obs`` at each step.
+
+def expert_action_policy() -> TensorDictModule:
+    """The policy that follows the expert: copies the env's ``"expert_action"`` into ``"action"``.
+
+    The expert itself lives in the env (``make_libero_env(..., expert=...)``), where it can read the
+    privileged state, so this policy has no state and works in any collector and process.
+    """
+    return TensorDictModule(_Identity(), in_keys=["expert_action"], out_keys=["action"])
+
+
+@dataclass
+class ExpertEnvFactory:
+    """Builds a camera-less LIBERO env with the task's scripted expert inside, starting at ``init_state_ids``.
+
+    Picklable, so TorchRL's multi-process collectors can build one per worker.
     """
 
-    def __init__(self, env: Any, expert: ScriptedExpert):
-        super().__init__()
-        self.in_keys = ["init_state_id"]
-        self.out_keys = ["action"]
-        self.spec = Composite(action=env.action_spec.clone())
-        # TorchRL's collector calls the policy once while it is built, to learn its outputs: until
-        # ``armed`` is set, calls return a no-op action and do not advance the expert
-        self.armed = False
-        self.env = env
-        self.expert = expert
-        self._episode: int | None = None
-        self.steps_since_finished = 0
+    suite: str
+    task_id: int
+    init_state_ids: list[int]
+    settle_steps: int = 20
+    max_steps: int = 1000
+    idle_steps: int = 20
+    env_kwargs: dict | None = None
+    expert_factory: ExpertFactory | None = None
 
-    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
-        if not self.armed:
-            tensordict.set("action", self.env.action_spec.zero())
-            return tensordict
-        if self._episode != self.env._episode_count:  # a reset happened since the last call
-            self._episode = self.env._episode_count
-            self.expert.reset(self.env.raw_env)
-            self.steps_since_finished = 0
-        action = np.asarray(self.expert.act(self.env.last_raw_obs), dtype=np.float64).reshape(-1)
-        if self.expert.finished:
-            self.steps_since_finished += 1
-        tensordict.set("action", torch.as_tensor(np.clip(action, -1.0, 1.0), dtype=torch.float32))
-        return tensordict
+    def __call__(self) -> Any:
+        from flip_rl.envs.libero import make_libero_env
+
+        if self.expert_factory is None:
+            from flip_rl.envs.experts import make_expert as factory
+        else:
+            factory = self.expert_factory
+        env = make_libero_env(
+            self.suite,
+            self.task_id,
+            views=(),
+            settle_steps=self.settle_steps,
+            max_episode_steps=self.max_steps,
+            env_kwargs=self.env_kwargs,
+            expert=factory(self.suite, self.task_id),
+            expert_idle_steps=self.idle_steps,
+        )
+        env.set_init_state_sequence(self.init_state_ids)
+        return env
+
+
+def _default_expert_factory(suite: str, task_id: int) -> ScriptedExpert:
+    from flip_rl.envs.experts import make_expert
+
+    return make_expert(suite, task_id)
+
+
+def _problem_info(bddl_file: str) -> dict[str, str]:
+    from libero.libero.envs import bddl_utils
+
+    return bddl_utils.get_problem_info(bddl_file)
 
 
 def _used_init_states(path: Path) -> set[int]:
@@ -115,19 +142,21 @@ def collect_task(
     env_kwargs: dict | None = None,
     progress: bool = True,
     position: int = 0,
+    workers: int = 1,
 ) -> dict[str, Any]:
-    """Collect up to ``episodes`` successful demos of one task (module docstring). Returns a summary dict."""
+    """Collect up to ``episodes`` successful demos of one task (module docstring). Returns a summary dict.
+
+    ``workers > 1`` runs that many env processes through TorchRL's ``MultiAsyncCollector`` (each with
+    its own share of the init states); episodes are re-rendered and written here, in this process.
+    """
     from torchrl.collectors import Collector
     from tqdm import tqdm
 
-    from flip_rl.envs.libero import make_libero_env
     from flip_rl.envs.libero_tasks import get_task
     from flip_rl.envs.replay import StateRenderer
 
     env_cfg = env_cfg or EnvConfig()
     collect_cfg = collect_cfg or CollectConfig()
-    if expert_factory is None:
-        from flip_rl.envs.experts import make_expert as expert_factory
     if episodes < 0:
         raise InputError(f"--episodes must be >= 0, got {episodes}")
     task = get_task(suite, task_id)
@@ -158,51 +187,61 @@ def collect_task(
             f"({n_states} in all, {len(used)} used); use another --init-state-offset"
         )
 
-    expert = expert_factory(suite, task_id)
-    env = make_libero_env(
-        suite,
-        task_id,
-        image_size=image_size,
-        views=(),
-        settle_steps=env_cfg.settle_steps,
-        max_episode_steps=collect_cfg.max_steps,
-        env_kwargs=env_kwargs,
-    )
-    env.set_init_state_sequence(candidates)
-    policy = ExpertPolicy(env, expert)
-    env.truncate_when = lambda: policy.steps_since_finished > collect_cfg.steps_after_finished
-    renderer = StateRenderer(suite, task_id, image_size=image_size, views=views, antialias=env_cfg.antialias)
-    header = libero_header(
-        bddl_file=task.bddl_file,
-        language=task.language,
-        problem_name=env.raw_env.problem_name,
-        domain_name=env.raw_env.domain_name,
-        image_size=image_size,
-        views=views,
-    )
-    model_file = env.raw_env.env.model.get_xml()
-    collector = Collector(
-        env,
-        policy,
+    expert_name = type((expert_factory or _default_expert_factory)(suite, task_id)).__name__
+    factories = [
+        ExpertEnvFactory(
+            suite,
+            task_id,
+            candidates[k :: max(1, workers)],
+            settle_steps=env_cfg.settle_steps,
+            max_steps=collect_cfg.max_steps,
+            idle_steps=collect_cfg.steps_after_finished,
+            env_kwargs=env_kwargs,
+            expert_factory=expert_factory,
+        )
+        for k in range(min(max(1, workers), len(candidates)))
+    ]
+    collector_kwargs = dict(
         frames_per_batch=collect_cfg.frames_per_batch,
         total_frames=-1,
         trajs_per_batch=1,
         traj_format="cat",
-        auto_register_policy_transforms=False,
     )
-    policy.armed = True
+    if len(factories) == 1:
+        collector = Collector(
+            factories[0](), expert_action_policy(), auto_register_policy_transforms=False, **collector_kwargs
+        )
+    else:
+        from torchrl.collectors import MultiAsyncCollector
+
+        collector = MultiAsyncCollector(factories, expert_action_policy(), **collector_kwargs)
+    renderer = StateRenderer(suite, task_id, image_size=image_size, views=views, antialias=env_cfg.antialias)
+    info = _problem_info(task.bddl_file)
+    header = libero_header(
+        bddl_file=task.bddl_file,
+        language=task.language,
+        problem_name=info["problem_name"],
+        domain_name=info["domain_name"],
+        image_size=image_size,
+        views=views,
+    )
+    model_file = renderer.raw_env.env.model.get_xml()  # the scene's MJCF, as every episode's env builds it
+    seen: set[int] = set()
     bar = tqdm(
         total=need, desc=f"collect {task.name[:40]}", unit="demo", disable=not progress, position=position
     )
     try:
         for traj in collector:
-            summary["attempts"] += 1
             init_id = int(traj.get("init_state_id")[0].item())
+            if init_id in seen:  # a worker that ran out of init states started its list again
+                continue
+            seen.add(init_id)
+            summary["attempts"] += 1
             rows = _rows_from_trajectory(traj)
             success = bool(rows.get(SUCCESS)[-1])
             frames = renderer.render_rgb(rows.get(SIM_STATE).numpy())  # T×V×H×W×3 upright
             rows.set(PIXELS, torch.from_numpy(frames).permute(0, 1, 4, 2, 3).contiguous())
-            attrs = {"init_state_id": init_id, "expert": type(expert).__name__, "success": success}
+            attrs = {"init_state_id": init_id, "expert": expert_name, "success": success}
             if not success:
                 # (the collector may already have started the next episode: judge from the trajectory)
                 ended_early = rows.batch_size[0] < collect_cfg.max_steps
@@ -226,7 +265,6 @@ def collect_task(
         bar.close()
         collector.shutdown()
         renderer.close()
-        env.close()
     return summary
 
 
@@ -247,38 +285,28 @@ def collect_demos(
     progress: bool = True,
     log: Callable[[str], None] = print,
 ) -> list[Path]:
-    """Collect demos for several tasks; returns the demo files (``<out>/<task>_demo.hdf5``).
-
-    ``workers > 1`` collects up to that many tasks at once, one process (and LIBERO env) per task.
-    """
+    """Collect demos for several tasks, one after the other; returns the demo files
+    (``<out>/<task>_demo.hdf5``). ``workers``: env processes per task (see :func:`collect_task`)."""
     if workers < 1:
         raise InputError(f"--workers must be >= 1, got {workers}")
-    kwargs = dict(
-        image_size=image_size,
-        views=list(views),
-        init_state_offset=init_state_offset,
-        env_cfg=env_cfg,
-        collect_cfg=collect_cfg,
-        expert_factory=expert_factory,
-        env_kwargs=env_kwargs,
-        progress=progress,
+    summaries = (
+        collect_task(
+            suite,
+            int(t),
+            episodes,
+            out,
+            image_size=image_size,
+            views=list(views),
+            init_state_offset=init_state_offset,
+            env_cfg=env_cfg,
+            collect_cfg=collect_cfg,
+            expert_factory=expert_factory,
+            env_kwargs=env_kwargs,
+            progress=progress,
+            workers=workers,
+        )
+        for t in tasks
     )
-    tasks = [int(t) for t in tasks]
-    if workers > 1 and len(tasks) > 1:
-        import multiprocessing as mp
-        from concurrent.futures import ProcessPoolExecutor
-
-        # spawn: a forked child would inherit the parent's GL/MuJoCo state
-        with ProcessPoolExecutor(min(workers, len(tasks)), mp_context=mp.get_context("spawn")) as pool:
-            futures = [
-                pool.submit(collect_task, suite, t, episodes, out, position=i, **kwargs)
-                for i, t in enumerate(tasks)
-            ]
-            summaries = [f.result() for f in futures]
-    else:
-        if workers > 1:
-            log("note: --workers > 1 parallelises over tasks; one task is collected in one process")
-        summaries = (collect_task(suite, t, episodes, out, **kwargs) for t in tasks)
     files = []
     for s in summaries:
         log(

@@ -9,14 +9,17 @@
 
 ``views=()`` builds no offscreen renderer (physics only, ~16 ms/step): scripted experts run this way and
 frames are re-rendered later from ``("obs","sim_state")`` with :class:`flip_rl.envs.replay.StateRenderer`.
-A privileged policy can read ``env.raw_env`` (LIBERO's ``ControlEnv``; ``env.raw_env.env`` is robosuite's
+With ``expert=`` (a :class:`~flip_rl.envs.experts.base.ScriptedExpert`) the env also emits the
+expert's next action as ``"expert_action"``, so any TorchRL policy (or collector, in any process) can
+follow it; ``expert_idle_steps`` truncates an episode that many steps after the expert's plan ended.
+A privileged policy can also read ``env.raw_env`` (LIBERO's ``ControlEnv``; ``env.raw_env.env`` is robosuite's
 env, rebuilt by every reset) and ``env.last_raw_obs`` (LIBERO's observation dict of the last step).
 Built on TorchRL's :class:`~torchrl.envs.LiberoWrapper` (init-state selection, termination on success).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Sequence
 from typing import Any, Literal
 
 import numpy as np
@@ -54,8 +57,13 @@ class FlipLiberoEnv(LiberoWrapper):
         views: Sequence[str] = DEFAULT_VIEWS,
         image_size: int = 64,
         antialias: bool = False,
+        expert: Any | None = None,
+        expert_idle_steps: int | None = None,
         **kwargs: Any,
     ):
+        self.expert = expert
+        self.expert_idle_steps = expert_idle_steps
+        self._expert_idle = 0
         self.views = tuple(views)
         self._image_size = int(image_size)
         self.antialias = bool(antialias)
@@ -63,9 +71,10 @@ class FlipLiberoEnv(LiberoWrapper):
         self.last_raw_obs: dict[str, np.ndarray] | None = None
         self.current_init_state_id: int | None = None
         self.init_state_sequence: list[int] | None = None  # episode k starts at sequence[k % len]
-        self.truncate_when: Callable[[], bool] | None = None  # extra truncation test, checked every step
         kwargs.setdefault("flip_image", False)
         super().__init__(env, camera=self.views[0] if self.views else "agentview", **kwargs)
+
+    _expert_ready = False  # the expert acts only after a reset handed it the env
 
     # -- access for privileged policies -------------------------------------------------------------
 
@@ -100,6 +109,14 @@ class FlipLiberoEnv(LiberoWrapper):
             init_state_id=Unbounded(shape=(1,), dtype=torch.int64, device=self.device),
             shape=(),
         )
+        if self.expert is not None:
+            self.observation_spec["expert_action"] = Bounded(
+                low=torch.as_tensor(low, dtype=torch.float32),
+                high=torch.as_tensor(high, dtype=torch.float32),
+                shape=(self._action_dim,),
+                dtype=torch.float32,
+                device=self.device,
+            )
         if self.group_repeats is not None:
             self.observation_spec["group_id"] = Unbounded(shape=(1,), dtype=torch.int64, device=self.device)
         self.action_spec = Bounded(
@@ -153,6 +170,11 @@ class FlipLiberoEnv(LiberoWrapper):
         )
         if self.views:
             out["obs", "pixels"] = self._read_pixels(obs)
+        if self.expert is not None and self._expert_ready:
+            action = np.asarray(self.expert.act(obs), dtype=np.float64).reshape(-1)
+            if self.expert.finished:
+                self._expert_idle += 1
+            out["expert_action"] = torch.as_tensor(np.clip(action, -1.0, 1.0), dtype=torch.float32)
         out.set_non_tensor("language_instruction", self.instruction)
         if self.group_repeats is not None:
             out["group_id"] = torch.tensor([self._current_group], dtype=torch.int64)
@@ -197,6 +219,10 @@ class FlipLiberoEnv(LiberoWrapper):
         self.current_init_state_id = self._current_init_state_index
         obs = self._raw_reset(self._env, init_state)
         self._elapsed = 0
+        if self.expert is not None:
+            self.expert.reset(self._env)
+            self._expert_idle = 0
+            self._expert_ready = True
         if self.group_repeats is not None:
             if self.group_id_mode == "init_state":
                 group = self._current_init_state_index
@@ -215,8 +241,8 @@ class FlipLiberoEnv(LiberoWrapper):
         obs = self._observe(self._env)
         success = bool(self._env.check_success())
         truncated = self.max_episode_steps is not None and self._elapsed >= self.max_episode_steps
-        if self.truncate_when is not None and not success:
-            truncated = truncated or bool(self.truncate_when())
+        if self.expert_idle_steps is not None and not success:
+            truncated = truncated or self._expert_idle > self.expert_idle_steps
         out = self._read_obs(obs, success=success)
         out["reward"] = torch.tensor([float(success)])
         out["terminated"] = torch.tensor([success], dtype=torch.bool)

@@ -5,9 +5,10 @@ from __future__ import annotations
 import h5py
 import numpy as np
 import pytest
+import torch
 from libero.libero.envs.env_wrapper import ControlEnv
 
-from flip_rl.collectors.demos import collect_demos
+from flip_rl.collectors.demos import ExpertEnvFactory, collect_demos, expert_action_policy
 from flip_rl.config import CollectConfig, EnvConfig
 from flip_rl.data.hdf5 import load_episodes, validate_libero_hdf5
 from flip_rl.data.schema import PIXELS
@@ -35,6 +36,32 @@ class StandInExpert(ScriptedExpert):
     @property
     def finished(self) -> bool:
         return self.steps >= 6
+
+
+def test_expert_inside_the_env_drives_a_plain_policy():
+    """The env emits the expert's next action; the stateless policy copies it (any collector/process)."""
+    from torchrl.envs.utils import check_env_specs
+
+    env = ExpertEnvFactory(
+        "libero_10",
+        0,
+        [5],
+        settle_steps=2,
+        max_steps=50,
+        idle_steps=2,
+        env_kwargs={"hard_reset": False},
+        expert_factory=lambda s, t: StandInExpert(TASK),
+    )()
+    try:
+        check_env_specs(env)
+        rollout = env.rollout(50, expert_action_policy())
+        assert rollout.shape[0] == 8  # 6 plan steps, then truncated 2 steps later
+        assert rollout["next", "truncated"][-1].item() and not rollout["next", "success"].any()
+        expected = torch.tensor([0.0, 0.0, -0.3, 0.0, 0.0, 0.0, -1.0])
+        assert torch.equal(rollout["action"], expected.expand(8, 7))
+        assert (rollout["init_state_id"] == 5).all()
+    finally:
+        env.close()
 
 
 @pytest.fixture
