@@ -12,8 +12,9 @@ frames are re-rendered later from ``("obs","sim_state")`` with :class:`flip_rl.e
 With ``expert=`` (a :class:`~flip_rl.envs.experts.base.ScriptedExpert`) the env also emits the
 expert's next action as ``"expert_action"``, so any TorchRL policy (or collector, in any process) can
 follow it; ``expert_idle_steps`` truncates an episode that many steps after the expert's plan ended.
-A privileged policy can also read ``env.raw_env`` (LIBERO's ``ControlEnv``; ``env.raw_env.env`` is robosuite's
-env, rebuilt by every reset) and ``env.last_raw_obs`` (LIBERO's observation dict of the last step).
+A privileged policy can also read ``env.raw_env`` (LIBERO's ``ControlEnv``; ``env.raw_env.env`` is
+robosuite's env, whose ``sim`` every reset rebuilds) and ``env.last_raw_obs`` (LIBERO's observation dict
+of the last step).
 Built on TorchRL's :class:`~torchrl.envs.LiberoWrapper` (init-state selection, termination on success).
 """
 
