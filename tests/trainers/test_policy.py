@@ -120,7 +120,7 @@ def test_load_policy_rejects_missing_or_foreign_checkpoints(tmp_path):
 def test_training_learns_the_chunks(tmp_path):
     store = FakeClipStore(n=4, n_val=0)
     store.episode_ids = lambda split="train": [0, 1, 2, 3]  # held-out = the training chunks: an overfit check
-    summary = train(_cfg(steps=200, **{"policy.train.ema_decay": 0.8}), store, str(tmp_path), progress=False)
+    summary = train(_cfg(steps=150, **{"policy.train.ema_decay": 0.8}), store, str(tmp_path), progress=False)
     val = summary["val"]
     assert val["action_mse"] < 0.3 * val["baseline_mean_action_mse"]
 
