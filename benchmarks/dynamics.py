@@ -108,9 +108,16 @@ def main(argv: list[str] | None = None) -> int:
 
     # -- autoencoder ---------------------------------------------------------------------------------
     t0 = time.perf_counter()
-    ae_sum = ae_trainer.train(cfg, store, run / "autoencoder", progress=False)
-    ae_seconds = time.perf_counter() - t0
-    print(f"[bench] autoencoder: {ae_seconds:.0f} s, val PSNR {ae_sum['val_psnr']:.2f} dB", flush=True)
+    if args.autoencoder:  # reuse a trained autoencoder checkpoint (copied into the run dir)
+        shutil.copytree(args.autoencoder, run / "autoencoder")
+        ae_eval = ae_trainer.evaluate(cfg, store, run / "autoencoder")
+        ae_sum, ae_seconds = {"val_psnr": ae_eval["psnr"]}, float("nan")
+        ae_note = f"reused from `{args.autoencoder}` (its training time is not part of this run)"
+    else:
+        ae_sum = ae_trainer.train(cfg, store, run / "autoencoder", progress=False)
+        ae_seconds = time.perf_counter() - t0
+        ae_note = f"{ae_seconds:.0f} s"
+    print(f"[bench] autoencoder: {ae_note}, val PSNR {ae_sum['val_psnr']:.2f} dB", flush=True)
 
     # -- variants ------------------------------------------------------------------------------------
     trained = {}
@@ -187,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         f"flow horizon L = {meta.get('horizon')}, history h = {cfg.data.history}.",
         "",
         f"Autoencoder: AutoencoderKL {a.block_out_channels} (latents {tuple(modules[args.variants[0]].generator.latent_shape)}), "
-        f"{a.train.steps} steps × {a.train.batch_size} frames, lr {a.train.lr}: {ae_seconds:.0f} s; held-out "
+        f"{a.train.steps} steps × {a.train.batch_size} frames, lr {a.train.lr}: {ae_note}; held-out "
         f"reconstruction PSNR {ae_sum['val_psnr']:.2f} dB. DiT: d = {d.hidden}, {d.depth} blocks (spatial/temporal "
         f"alternating), {d.heads} heads, patch {d.patch_size}, {d.prediction_type}, {d.num_train_timesteps} train "
         f"timesteps ({d.beta_schedule}), {d.train.steps} steps × batch {d.train.batch_size} (× views), lr {d.train.lr}, "
