@@ -58,13 +58,15 @@ def du_bytes(path: Path) -> int:
 
 
 def bench_trackers(demos: Path, episodes: int, max_frames: int, cfg: AnnotateConfig, cotracker: str | None):
+    from flip_rl.annotate.pipeline import hdf5_files
     from flip_rl.data.hdf5 import load_episodes, validate_libero_hdf5
     from flip_rl.envs.replay import StateRenderer
 
-    files = sorted(demos.rglob("*.hdf5"))
+    files = hdf5_files([demos])  # the demos, not collect's failures/
     if not files:
         raise SystemExit(f"no .hdf5 demos under {demos}")
-    rows_out = {"sim": [0, 0.0], "sim (render only)": [0, 0.0], "opencv": [0, 0.0]}
+    rows_out = {"sim": [0, 0.0], "opencv": [0, 0.0]}
+    track_seconds = 0.0
     if cotracker:
         rows_out["cotracker"] = [0, 0.0]
     errs, errs_moving, agree, n_eps = [], [], [], 0
@@ -98,8 +100,7 @@ def bench_trackers(demos: Path, episodes: int, max_frames: int, cfg: AnnotateCon
             paper_ms.append((time.perf_counter() - t0) * 1000 / t_len / rec.depth.shape[1])
             rows_out["sim"][0] += t_len
             rows_out["sim"][1] += dt_sim
-            rows_out["sim (render only)"][0] += t_len
-            rows_out["sim (render only)"][1] += dt_sim - dt_track
+            track_seconds += dt_track
             frames = torch.from_numpy(np.ascontiguousarray(rec.rgb.transpose(0, 1, 4, 2, 3)))
             t0 = time.perf_counter()
             est = cv.track(frames, grid=cfg.grid, horizon=cfg.horizon)
@@ -130,6 +131,7 @@ def bench_trackers(demos: Path, episodes: int, max_frames: int, cfg: AnnotateCon
         "episodes": n_eps,
         "frames": rows_out["sim"][0],
         "paper_track_ms": float(np.mean(paper_ms)),
+        "track_ms": track_seconds * 1000 / max(rows_out["sim"][0], 1),
     }
     return fps, ade
 
@@ -186,7 +188,7 @@ def main(argv: list[str] | None = None) -> int:
     lines += [
         "",
         "sim = replay + depth/segmentation/RGB render of both views + tracking; the tracking arithmetic alone "
-        f"costs {1000 / fps['sim'] - 1000 / fps['sim (render only)']:.2f} ms/frame here, and "
+        f"costs {ade['track_ms']:.2f} ms/frame (both views) here, and "
         f"{ade['paper_track_ms']:.2f} ms per frame per view at the paper's 529 points × 16 steps.",
         "",
         "ADE of the OpenCV tracker against the exact sim tracker (same frames; points the sim tracker calls "
@@ -207,6 +209,8 @@ def main(argv: list[str] | None = None) -> int:
         disk = du_bytes(real)
         lines += [f"| {real} on disk ({len(st)} frames) | {disk / max(len(st), 1):,.0f} (du / frames) |"]
     n_frames = 50 * 10 * args.assumed_length
+    if (real / "store.json").exists():
+        lines += ["", f"Mean episode length of {real}: {len(st) / max(len(st.episodes), 1):.0f} steps."]
     lines += [
         "",
         f"Paper-shape store for 50 demos × 10 tasks at an assumed {args.assumed_length} steps per demo "
