@@ -551,10 +551,13 @@ def read_model_file(path: str | os.PathLike, demo: str) -> str:
 
 
 def _expand(paths: Sequence[str]) -> list[Path]:
+    """Files as given; folders searched recursively, except ``failures/`` subfolders (collect's failed
+    episodes, which are imported only when named explicitly)."""
     out: list[Path] = []
     for p in map(Path, paths):
         if p.is_dir():
-            out.extend(sorted(p.rglob("*.hdf5")) + sorted(p.rglob("*.h5")))
+            found = sorted(p.rglob("*.hdf5")) + sorted(p.rglob("*.h5"))
+            out.extend(f for f in found if "failures" not in f.relative_to(p).parts[:-1])
         else:
             out.append(p)
     return out
