@@ -70,6 +70,9 @@ def main(argv: list[str] | None = None) -> int:
         help="torch threads (1: 2 threads on a loaded 2-core box cost 5× the CPU)",
     )
     p.add_argument("overrides", nargs="*", default=[], help="config overrides of the tiny preset")
+    p.add_argument(
+        "--autoencoder", default=None, help="reuse this trained autoencoder run dir (skip its training)"
+    )
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     cpu0, wall0 = time.process_time(), time.perf_counter()
