@@ -27,6 +27,56 @@ from flip_rl.trainers.value import curve_episodes, load_value_module, open_store
 from flip_rl.viz.values import plot_value_curves
 
 RESULTS = Path(__file__).resolve().parent / "results"
+
+
+class WithFailures:
+    """A store plus failed episodes read from LIBERO HDF5 files (the expert's discarded attempts), as held-out
+    "val" episodes with ``success=False`` — for the success AUC only (the value never trains on them).
+
+    Frames are ``obs/<view>_rgb`` rows flipped upright, as the store's import does.
+    """
+
+    def __init__(self, store, paths: list[Path], view: str = "agentview"):
+        import h5py
+        from tensordict import TensorDict
+
+        from flip_rl.data.schema import PIXELS, SUCCESS, TASK_INDEX
+
+        self.store = store
+        self.extra: list[TensorDict] = []
+        index = {t["language_instruction"]: t["task_index"] for t in store.tasks}
+        for path in paths:
+            with h5py.File(path, "r") as f:
+                language = json.loads(f["data"].attrs["problem_info"])["language_instruction"]
+                if language not in index:
+                    continue
+                for key in sorted(f["data"].keys()):
+                    demo = f["data"][key]
+                    if bool(demo.attrs.get("success", False)):
+                        continue
+                    pix = torch.from_numpy(demo["obs"][f"{view}_rgb"][()]).permute(0, 3, 1, 2).flip(-2)
+                    n = pix.shape[0]
+                    self.extra.append(
+                        TensorDict(
+                            {
+                                PIXELS: pix[:, None],
+                                TASK_INDEX: torch.full((n,), index[language]),
+                                SUCCESS: torch.zeros(n, dtype=torch.bool),
+                            },
+                            [n],
+                        )
+                    )
+        self.base = max(store.episode_ids(None)) + 1
+        self.tasks, self.language_table, self.meta = store.tasks, store.language_table, store.meta
+
+    def episode_ids(self, split):
+        ids = self.store.episode_ids(split)
+        return ids + [self.base + i for i in range(len(self.extra))] if split in ("val", None) else ids
+
+    def episode(self, eid):
+        return self.extra[eid - self.base] if eid >= self.base else self.store.episode(eid)
+
+
 METRICS = [
     ("spearman", "Spearman(value, time) ↑"),
     ("drop_fraction", "steps where value drops ↓"),
@@ -49,6 +99,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--store", default="/work/data/store_tiny")
     p.add_argument("--synthetic", action="store_true", help="use write_synthetic_store instead of --store")
+    p.add_argument("--failures", default=None, help="folder of LIBERO HDF5 files with failed episodes (AUC)")
     p.add_argument("--run-dir", default="/tmp/flip_value_bench")
     p.add_argument("--clip-lengths", type=int, nargs="+", default=[1, 4])
     p.add_argument("--threads", type=int, default=1)
@@ -70,6 +121,9 @@ def main(argv: list[str] | None = None) -> int:
         source = f"{store_path}"
     store = open_store(store_path)
     n_train, n_val = len(store.episode_ids("train")), len(store.episode_ids("val"))
+    if args.failures:
+        store = WithFailures(store, sorted(Path(args.failures).glob("*.hdf5")))
+        source += f" + {len(store.extra)} failed episode(s) from {args.failures} (AUC only)"
     print(
         f"store {source}: {n_train} train / {n_val} val episodes, tasks {[t['language_instruction'] for t in store.tasks]}"
     )
