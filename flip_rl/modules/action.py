@@ -41,6 +41,7 @@ from flip_rl.config import ActionConfig
 from flip_rl.data.schema import FLOW_POINTS, HISTORY_PIXELS, LANGUAGE_EMBEDDING
 from flip_rl.errors import InputError
 from flip_rl.modules.blocks import PatchEmbed, Transformer, fourier_point_features, patchify, sincos_embed_2d
+from flip_rl.modules.checks import check_finite, check_last_dim
 
 PRED_POINTS = ("pred_flow", "points")
 PRED_SCALE = ("pred_flow", "scale")
@@ -137,6 +138,7 @@ def check_action_inputs(td: TensorDictBase, shapes: ActionShapes, need_target: b
     if points is None or points.dim() != 5 or points.shape[0] != b or points.shape[1] != v:
         got = None if points is None else tuple(points.shape)
         raise InputError(f"action module: {FLOW_POINTS} must be B×V×L×K×2 with B={b}, V={v}, got {got}")
+    check_last_dim(points, FLOW_POINTS, 2)
     if need_target and points.shape[2] != shapes.horizon:
         raise InputError(
             f"action module: training needs {FLOW_POINTS} with L={shapes.horizon} steps, got {points.shape[2]}"
@@ -147,6 +149,7 @@ def check_action_inputs(td: TensorDictBase, shapes: ActionShapes, need_target: b
         raise InputError(
             f"action module: {LANGUAGE_EMBEDDING!r} must be B×E or B×T×E with E={shapes.embedding_dim}, got {got}"
         )
+    check_finite(lang, LANGUAGE_EMBEDDING)
 
 
 class FlowTokenizer(nn.Module):

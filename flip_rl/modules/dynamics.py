@@ -50,6 +50,7 @@ from flip_rl.modules.blocks import (
     sincos_embed_2d,
     unpatchify,
 )
+from flip_rl.modules.checks import check_finite, check_pixels
 
 HISTORY_LATENTS = ("history", "latents")
 FUTURE_LATENTS = ("future", "latents")
@@ -289,6 +290,7 @@ class VideoGenerator(nn.Module):
     # -- input checks --------------------------------------------------------------------------------
     def check_history(self, pixels: torch.Tensor) -> None:
         s = self.image_size
+        check_pixels(pixels, HISTORY_PIXELS, views=self.views, size=s)
         if pixels.dim() != 6 or tuple(pixels.shape[1:]) != (self.history, self.views, 3, s, s):
             raise InputError(
                 f"{HISTORY_PIXELS}: expected B×{self.history}×{self.views}×3×{s}×{s} uint8, "
@@ -312,6 +314,7 @@ class VideoGenerator(nn.Module):
             raise InputError(
                 f"{FLOW_POINTS}: {points.shape[2]} flow steps, the model generates {self.horizon}"
             )
+        check_finite(points, FLOW_POINTS)
         if visible.shape != points.shape[:-1]:
             raise InputError(
                 f"{FLOW_VISIBLE}: expected shape {tuple(points.shape[:-1])}, got {tuple(visible.shape)}"
@@ -503,6 +506,7 @@ class FlowConditionedVideoDiT(TensorDictModule):
             raise InputError(
                 f"{LANGUAGE_EMBEDDING}: expected {b}×{g.embedding_dim}, got {tuple(language.shape)}"
             )
+        check_finite(language, LANGUAGE_EMBEDDING)
         latents = g.sample_latents(
             history_encoding, points, visible, language, steps, generator, scale, sampler
         )

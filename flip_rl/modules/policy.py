@@ -52,6 +52,7 @@ from flip_rl.modules.blocks import (
     sincos_embed_1d,
     sincos_embed_2d,
 )
+from flip_rl.modules.checks import check_finite, check_pixels
 
 VARIANTS = ("dp", "f", "v", "fv")
 PLANNER_FLOW = ("plan", "flow")
@@ -275,7 +276,9 @@ class PolicyNetwork(nn.Module):
         d = self.dims
         b = history_pixels.shape[0]
         _check_shape(HISTORY_PIXELS, history_pixels, (b, d.history, d.views, 3, d.image_size, d.image_size))
+        check_pixels(history_pixels, HISTORY_PIXELS, views=d.views, size=d.image_size, allow_float=True)
         _check_shape(LANGUAGE_EMBEDDING, language, (b, d.embedding_dim))
+        check_finite(language, LANGUAGE_EMBEDDING)
         lang = self.language(language.float())
         tokens = [lang[:, None] + self.type_embed[0]]
         if self.proprio is not None:
@@ -292,6 +295,7 @@ class PolicyNetwork(nn.Module):
             if flow is None:
                 raise InputError(f"policy variant {self.cfg.variant!r} needs a flow plan")
             _check_shape("flow plan", flow, (b, d.views, d.plan_horizon, d.num_points, 2))
+            check_finite(flow, "flow plan")
             tokens.append(self._flow_tokens(flow.float(), flow_visible))
         if self.use_video:
             if video is None:
@@ -301,6 +305,7 @@ class PolicyNetwork(nn.Module):
                     f"video plan: expected B×F×V×3×H×W with F >= {d.plan_horizon}, got {tuple(video.shape)}"
                 )
             _check_shape("video plan", video[:, :1], (b, 1, d.views, 3, d.image_size, d.image_size))
+            check_pixels(video, "video plan", views=d.views, size=d.image_size, allow_float=True)
             idx = self.video_frames(d.plan_horizon)
             frames = video[:, idx].float() / 127.5 - 1
             tokens.append(self._images(frames, torch.tensor(idx) + 1, kind=4))

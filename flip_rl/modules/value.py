@@ -36,6 +36,7 @@ from flip_rl.config import ValueConfig
 from flip_rl.data.schema import LANGUAGE_EMBEDDING
 from flip_rl.errors import InputError
 from flip_rl.modules.blocks import PatchEmbed, Transformer, sincos_embed_1d, sincos_embed_2d
+from flip_rl.modules.checks import check_finite, check_pixels
 
 STATE_VALUE = "state_value"
 
@@ -224,6 +225,7 @@ class LIVNetwork(nn.Module):
             raise InputError(
                 f"value frames: expected ...×3×{self.image_size}×{self.image_size} images, got {tuple(frames.shape)}"
             )
+        check_pixels(frames, "value frames", size=self.image_size, allow_float=True)
         x = frames.float() / 255.0 if frames.dtype == torch.uint8 else frames.float()
         return x * 2.0 - 1.0
 
@@ -291,6 +293,7 @@ class LIVNetwork(nn.Module):
                 f"language_embedding: expected B×{self.embedding_dim} (or B×T_g×{self.embedding_dim}), "
                 f"got {tuple(language_embedding.shape)}"
             )
+        check_finite(language_embedding, LANGUAGE_EMBEDDING)
         return F.normalize(self.language_head(language_embedding.float()), dim=-1)
 
     def value_from_latents(self, image_latent: torch.Tensor, goal_latent: torch.Tensor) -> torch.Tensor:
