@@ -263,6 +263,9 @@ class PolicyConfig:
     video_key: list[str] = field(default_factory=lambda: ["future", "pixels"])  # ("plan","video") when acting
     eval_batches: int = 4  # held-out batches of the offline action-MSE evaluation
     eval_steps_sweep: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16])  # DDIM steps compared
+    # CPU threads while acting (0: torch's default). 2 threads on a loaded 2-core machine made one chunk
+    # cost 1.8 s instead of 52 ms (OpenMP oversubscription next to the simulator)
+    acting_threads: int = 1
     # EMA 0.99: with 0.999 a 400-step run's average would still weigh its random init by 0.999^400 ≈ 0.67
     train: TrainConfig = _train(steps=400, batch_size=16, lr=3e-4, ema_decay=0.99)
 

@@ -301,6 +301,8 @@ def _check_dataset(
             raise HDF5FormatError(path, f"shape {shape}: expected {want}", demo=demo, key=key)
     if dtype is not None and ds.dtype != dtype:
         raise HDF5FormatError(path, f"dtype {ds.dtype}: expected {np.dtype(dtype)}", demo=demo, key=key)
+    if dtype is None and ds.dtype.kind not in "biuf":
+        raise HDF5FormatError(path, f"dtype {ds.dtype}: expected numbers", demo=demo, key=key)
     if shape and shape[0] > 0:
         try:
             ds[-1]  # the tail is what a truncated file loses
