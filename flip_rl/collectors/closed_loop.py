@@ -206,6 +206,17 @@ def summarize(per_task: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     }
 
 
+def _run_tasks(cfg, agent, suite, tasks, episodes, video_dir, per_task) -> None:
+    """Run every task's episodes into ``per_task`` (one env per task, closed after)."""
+    for task_id in tasks:
+        env = make_agent_env(cfg, suite, task_id, agent.policy.dims.image_size, cfg.eval.init_state_offset)
+        try:
+            torch.manual_seed(cfg.seed + task_id)
+            per_task[f"{suite}/{task_id}"] = run_task(agent, env, episodes, video_dir, desc=f"task{task_id}")
+        finally:
+            env.close()
+
+
 def evaluate_closed_loop(
     cfg: FlipConfig,
     policy_ckpt: str | Path,
@@ -233,13 +244,13 @@ def evaluate_closed_loop(
         agent = make_agent(cfg, policy_ckpt, world_model_dir, device=cfg.device)
     agent.record_plans = video_dir is not None
     per_task: dict[str, list[dict[str, Any]]] = {}
-    for task_id in tasks:
-        env = make_agent_env(cfg, suite, task_id, agent.policy.dims.image_size, cfg.eval.init_state_offset)
-        try:
-            torch.manual_seed(cfg.seed + task_id)
-            per_task[f"{suite}/{task_id}"] = run_task(agent, env, episodes, video_dir, desc=f"task{task_id}")
-        finally:
-            env.close()
+    threads = torch.get_num_threads()
+    if cfg.policy.acting_threads > 0 and str(cfg.device).startswith("cpu"):
+        torch.set_num_threads(cfg.policy.acting_threads)
+    try:
+        _run_tasks(cfg, agent, suite, tasks, episodes, video_dir, per_task)
+    finally:
+        torch.set_num_threads(threads)
     result = {
         "variant": agent.policy.cfg.variant,
         "suite": suite,

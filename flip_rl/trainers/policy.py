@@ -31,7 +31,14 @@ from flip_rl.trainers.checkpoint import CheckpointError, load_checkpoint, read_m
 from flip_rl.trainers.trainer import Trainer
 
 # PolicyConfig fields that do not change the network: free to differ between training and use.
-RUNTIME_FIELDS = ("train", "n_action_steps", "inference_steps", "eval_batches", "eval_steps_sweep")
+RUNTIME_FIELDS = (
+    "train",
+    "n_action_steps",
+    "inference_steps",
+    "eval_batches",
+    "eval_steps_sweep",
+    "acting_threads",
+)
 
 
 def open_store(cfg: FlipConfig, store: Any):
