@@ -82,9 +82,11 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--store", required=name == "train", default=None, help="clip store directory")
         p.add_argument("--run-dir", default=None, help="where checkpoints and logs go (default: from config)")
         p.add_argument("--ckpt", default=None, help="checkpoint directory to evaluate / start from")
-        p.add_argument("--suite", default="libero_10")
-        p.add_argument("--tasks", type=int, nargs="+", default=None)
-        p.add_argument("--episodes", type=int, default=None)
+        p.add_argument("--suite", default=None, help="LIBERO suite (closed-loop eval; = env.suite)")
+        p.add_argument("--tasks", type=int, nargs="+", default=None, help="task ids (= env.tasks)")
+        p.add_argument(
+            "--episodes", type=int, default=None, help="episodes per task (= eval.episodes_per_task)"
+        )
         _add_config_args(p)
 
     # -- viz --------------------------------------------------------------------------------------

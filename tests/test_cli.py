@@ -28,3 +28,34 @@ def test_bad_input_is_one_line_without_traceback(tmp_path, capsys):
     code = cli.main(["train", "value", "--store", str(tmp_path / "missing")])
     err = capsys.readouterr().err
     assert code == 2 and err.count("\n") == 1 and "no such clip store" in err
+
+
+def test_eval_shorthands_become_config(monkeypatch, tmp_path):
+    from flip_rl.trainers import dispatch
+
+    seen = {}
+
+    class FakeModule:
+        @staticmethod
+        def evaluate(cfg, store, ckpt, out_dir=None):
+            seen.update(tasks=cfg.env.tasks, episodes=cfg.eval.episodes_per_task, suite=cfg.env.suite)
+            return {}
+
+    monkeypatch.setattr(dispatch.importlib, "import_module", lambda name: FakeModule)
+    args = cli.build_parser().parse_args(
+        [
+            "eval",
+            "policy",
+            "--ckpt",
+            str(tmp_path),
+            "--tasks",
+            "0",
+            "5",
+            "--episodes",
+            "3",
+            "--suite",
+            "libero_90",
+        ]
+    )
+    assert dispatch.cli_eval(args) == 0
+    assert seen == {"tasks": [0, 5], "episodes": 3, "suite": "libero_90"}

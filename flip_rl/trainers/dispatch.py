@@ -16,7 +16,15 @@ from flip_rl.errors import InputError
 
 
 def _config(args: argparse.Namespace):
-    cfg = load_config(args.preset, list(args.overrides))
+    overrides = list(args.overrides)
+    # --suite / --tasks / --episodes are shorthands for the env and eval config fields
+    if args.suite is not None:
+        overrides.append(f"env.suite={args.suite}")
+    if args.tasks:
+        overrides.append(f"env.tasks=[{','.join(str(t) for t in args.tasks)}]")
+    if args.episodes is not None:
+        overrides.append(f"eval.episodes_per_task={args.episodes}")
+    cfg = load_config(args.preset, overrides)
     if args.store is not None and not Path(args.store).exists():
         raise InputError(
             f"--store {args.store}: no such clip store (expected a directory made by `flip-rl annotate`)"
