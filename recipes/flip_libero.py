@@ -41,7 +41,7 @@ class Run:
 
     @property
     def store(self) -> Path:
-        return self.dir / "store"
+        return self.dir / self.cfg.data.store  # an absolute data.store points outside the run
 
     def module_dir(self, name: str) -> Path:
         return self.dir / name

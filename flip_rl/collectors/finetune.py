@@ -162,13 +162,13 @@ def finetune(
     """
     if rounds < 1:
         raise InputError(f"--rounds {rounds}: expected >= 1")
-    from flip_rl.trainers.policy import open_store
+    from flip_rl.data.store import open_store
 
     ckpt_dir = Path(ckpt_dir)
     if not (ckpt_dir / "policy").exists():
         raise InputError(f"--ckpt-dir {ckpt_dir}: no policy/ run directory (train the policy first)")
     suite = suite or cfg.env.suite
-    store = open_store(cfg, store)
+    store = open_store(store, cfg)
     log_path = ckpt_dir / LOG_FILE
     log = json.loads(log_path.read_text()) if log_path.exists() else {"rounds": []}
     first = len(log["rounds"])

@@ -652,3 +652,25 @@ __all__ = [
     "synthetic_episode",
     "write_synthetic_store",
 ]
+
+
+def open_store(store: Any, cfg: Any = None) -> Any:
+    """A :class:`ClipStore` from a path, opened for ``cfg``'s history h, flow horizon L and action horizon Ta
+    (a :class:`~flip_rl.config.FlipConfig`; store defaults when None); a store object passes through."""
+    if store is None:
+        raise InputError("--store: this command needs a clip store (make one with `flip-rl annotate`)")
+    if not isinstance(store, str | os.PathLike):
+        return store
+    path = Path(store)
+    if not (path / META_FILE).exists():
+        raise InputError(
+            f"clip store {str(path)!r}: no such store (expected a directory made by `flip-rl annotate`)"
+        )
+    kwargs = {}
+    if cfg is not None:
+        kwargs = {
+            "history": cfg.data.history,
+            "future": cfg.annotate.horizon,
+            "action_horizon": cfg.policy.action_horizon,
+        }
+    return ClipStore.open(path, **kwargs)

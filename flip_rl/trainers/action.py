@@ -23,6 +23,7 @@ from torch import nn
 
 from flip_rl.config import ActionConfig, config_from_dict
 from flip_rl.data.schema import FLOW_POINTS, HISTORY_PIXELS, LANGUAGE_EMBEDDING
+from flip_rl.data.store import open_store
 from flip_rl.errors import InputError
 from flip_rl.io import write_text_atomic
 from flip_rl.metrics.flow import best_of_n_metrics, flow_metrics
@@ -32,20 +33,6 @@ from flip_rl.trainers.checkpoint import CheckpointError, load_checkpoint, read_m
 from flip_rl.trainers.trainer import Trainer
 
 NAME = "action"
-
-
-def open_store(store: Any, cfg: Any) -> Any:
-    """A ClipStore from a path (shapes from ``cfg``), or the given store-like object itself."""
-    if hasattr(store, "sample"):
-        return store
-    path = Path(store)
-    if not path.exists():
-        raise InputError(f"clip store {str(path)!r}: no such directory (make one with `flip-rl annotate`)")
-    from flip_rl.data.store import ClipStore
-
-    return ClipStore.open(
-        path, history=cfg.data.history, future=cfg.annotate.horizon, action_horizon=cfg.policy.action_horizon
-    )
 
 
 def shapes_from_store(store: Any) -> ActionShapes:

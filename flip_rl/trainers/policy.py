@@ -23,6 +23,7 @@ from tqdm.auto import tqdm
 
 from flip_rl.config import FlipConfig, PolicyConfig, config_from_dict
 from flip_rl.data.schema import ACTION, ACTION_MASK
+from flip_rl.data.store import open_store
 from flip_rl.errors import InputError
 from flip_rl.io import write_text_atomic
 from flip_rl.modules.policy import PlanConditionedDiffusionPolicy, PolicyDims
@@ -39,20 +40,6 @@ RUNTIME_FIELDS = (
     "eval_steps_sweep",
     "acting_threads",
 )
-
-
-def open_store(cfg: FlipConfig, store: Any):
-    """A ClipStore for the policy (history h, future L frames, chunks of Ta actions); objects pass through."""
-    if not isinstance(store, (str, Path)):
-        return store
-    from flip_rl.data.store import ClipStore
-
-    return ClipStore.open(
-        str(store),
-        history=cfg.data.history,
-        future=cfg.annotate.horizon,
-        action_horizon=cfg.policy.action_horizon,
-    )
 
 
 def action_stats(store: Any, split: str = "train") -> tuple[torch.Tensor, torch.Tensor]:
@@ -152,7 +139,7 @@ def train(cfg: FlipConfig, store: Any, run_dir: str, progress: bool = True) -> d
     (action MSE of the EMA policy with ``inference_steps`` DDIM steps on held-out chunks).
     """
     torch.manual_seed(cfg.seed)
-    store = open_store(cfg, store)
+    store = open_store(store, cfg)
     tc = _train_config(cfg)
     probe = store.sample(1, split="train", generator=torch.Generator().manual_seed(cfg.seed))
     dims = PolicyDims.from_sample(probe, cfg.policy.flow_key)
@@ -245,7 +232,7 @@ def evaluate(cfg: FlipConfig, store: Any, ckpt: str | Path, out_dir: str | None 
         root = path.parent if path.parent.name == "ckpt" else path  # a step_* dir → its ckpt/
         world_model_dir = root.parent.parent if root.name == "ckpt" else root.parent
         return evaluate_closed_loop(cfg, path, world_model_dir, out_dir=out_dir)
-    store = open_store(cfg, store)
+    store = open_store(store, cfg)
     policy = load_policy(ckpt, device=cfg.device, cfg=cfg.policy)
     batches = _val_batches(cfg, store, cfg.policy.eval_batches, cfg.policy.train.batch_size)
     sweep = sorted({*cfg.policy.eval_steps_sweep, cfg.policy.inference_steps})

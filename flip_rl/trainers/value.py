@@ -19,6 +19,7 @@ from typing import Any
 import torch
 
 from flip_rl.config import ValueConfig, config_from_dict
+from flip_rl.data.store import open_store
 from flip_rl.data.value_samples import LIVSubtrajectorySampler, clip_indices, episode_summary, view_pixels
 from flip_rl.errors import InputError
 from flip_rl.io import write_text_atomic
@@ -35,23 +36,6 @@ def value_config(cfg: Any) -> ValueConfig:
     if not isinstance(vcfg, ValueConfig):
         raise InputError(f"value trainer: expected a FlipConfig or ValueConfig, got {type(cfg).__name__}")
     return vcfg
-
-
-def open_store(store: Any, cfg: Any = None) -> Any:
-    """A ClipStore from a store object or a path (shapes from ``cfg`` when it is a FlipConfig)."""
-    if not isinstance(store, (str, Path)):
-        return store
-    path = Path(store)
-    if not path.exists():
-        raise InputError(f"clip store {str(path)!r}: no such directory (make one with `flip-rl annotate`)")
-    from flip_rl.data.store import ClipStore
-
-    kwargs = {}
-    if hasattr(cfg, "data") and hasattr(cfg, "annotate"):
-        kwargs = {"history": cfg.data.history, "future": cfg.annotate.horizon}
-        if hasattr(cfg, "policy"):
-            kwargs["action_horizon"] = cfg.policy.action_horizon
-    return ClipStore.open(path, **kwargs)
 
 
 def _store_shapes(store: Any) -> tuple[int, int]:

@@ -113,7 +113,7 @@ def test_training_resumes_from_the_latest_checkpoint(store, tmp_path):
 
 def test_bad_paths_are_clear_errors(tmp_path):
     cfg = load_config("tiny", SMALL)
-    with pytest.raises(InputError, match="no such directory"):
+    with pytest.raises(InputError, match="missing_store'?: no such store"):
         train(cfg, tmp_path / "missing_store", tmp_path / "run")
     with pytest.raises(CheckpointError, match="no such directory"):
         load_value_module(tmp_path / "nothing")
