@@ -155,7 +155,7 @@ def run_task(
             }
             result["env_seconds"] = seconds - result["planning_seconds"] - result["control_seconds"]
             if video_dir is not None:
-                from flip_rl.viz.plan_video import write_mp4
+                from flip_rl.viz.media import write_mp4
 
                 path = video_dir / f"{desc}_init{result['init_state']}_{'ok' if success else 'fail'}.mp4"
                 write_mp4(path, episode_frames(traj, agent), fps=20)

@@ -122,7 +122,8 @@ def evaluate_long_horizon(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run the eval (module docstring) on ``episodes`` held-out episodes; returns the metrics dict."""
-    from flip_rl.viz.plan_video import plan_video_frames, write_mp4, write_png
+    from flip_rl.viz.media import write_mp4, write_png
+    from flip_rl.viz.plan_video import plan_video_frames
 
     shapes = WorldShapes.from_store_meta(store.meta, cfg.data.history)
     env = make_world_model_env(wm, shapes, seed=cfg.planner.seed)

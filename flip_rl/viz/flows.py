@@ -20,7 +20,7 @@ import torch
 
 from flip_rl.data.schema import FLOW_POINTS, FLOW_VISIBLE, PIXELS
 from flip_rl.errors import InputError
-from flip_rl.io import atomic_path
+from flip_rl.viz.media import write_mp4, write_png
 
 STILL_PX = 0.5
 
@@ -85,32 +85,6 @@ def most_moving_frame(points: torch.Tensor, visible: torch.Tensor) -> int:
     return int(score.argmax())
 
 
-def write_flow_video(path: str | Path, frames: list[np.ndarray], fps: int = 10) -> Path:
-    """RGB frames → an mp4 (OpenCV's mp4v codec), written atomically."""
-    path = Path(path)
-    h, w = frames[0].shape[:2]
-    with atomic_path(path) as tmp:
-        tmp_mp4 = tmp.with_suffix(".mp4")
-        writer = cv2.VideoWriter(str(tmp_mp4), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-        if not writer.isOpened():
-            raise InputError(f"cannot write video {path} (OpenCV has no mp4v encoder here); use a .png")
-        for f in frames:
-            writer.write(cv2.cvtColor(f, cv2.COLOR_RGB2BGR))
-        writer.release()
-        tmp_mp4.replace(tmp)
-    return path
-
-
-def write_png(path: str | Path, image: np.ndarray) -> Path:
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        ok, buf = cv2.imencode(".png", cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
-        if not ok:
-            raise InputError(f"cannot encode PNG for {path}")
-        tmp.write_bytes(buf.tobytes())
-    return path
-
-
 def render_episode_flows(
     rows, out: str | Path, *, frame: int | None = None, scale: int = 4, fps: int = 10
 ) -> Path:
@@ -124,7 +98,7 @@ def render_episode_flows(
         return write_png(out, flow_frame(pixels[t], points[t], visible[t], scale))
     if out.suffix.lower() == ".mp4":
         frames = [flow_frame(pixels[t], points[t], visible[t], scale) for t in range(pixels.shape[0])]
-        return write_flow_video(out, frames, fps)
+        return write_mp4(out, frames, fps)
     raise InputError(f"--out {str(out)!r}: expected a .mp4 or .png path")
 
 

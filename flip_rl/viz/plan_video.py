@@ -11,14 +11,9 @@ real video's clips, dashed grey) with the current step marked.
 
 from __future__ import annotations
 
-import os
-from pathlib import Path
-
 import cv2
 import numpy as np
 import torch
-
-from flip_rl.io import atomic_path
 
 _TRACK_COLOURS = [
     (230, 25, 75),
@@ -116,32 +111,3 @@ def plan_video_frames(
             )
             out.append(frame)
     return out
-
-
-def write_mp4(path: str | os.PathLike, frames: list[np.ndarray], fps: int = 8) -> Path:
-    """Write RGB frames as an mp4 (OpenCV's mp4v), atomically."""
-    path = Path(path)
-    if not frames:
-        raise ValueError("write_mp4: no frames")
-    h, w = frames[0].shape[:2]
-    with atomic_path(path) as tmp:
-        video_tmp = tmp.with_suffix(".mp4")
-        writer = cv2.VideoWriter(str(video_tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
-        if not writer.isOpened():
-            raise OSError(f"OpenCV cannot write {path}")
-        for f in frames:
-            writer.write(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR))
-        writer.release()
-        os.replace(video_tmp, tmp)
-    return path
-
-
-def write_png(path: str | os.PathLike, frame: np.ndarray) -> Path:
-    """One RGB frame as a PNG, atomically."""
-    path = Path(path)
-    with atomic_path(path) as tmp:
-        ok, buf = cv2.imencode(".png", cv2.cvtColor(frame, cv2.COLOR_RGB2BGR))
-        if not ok:
-            raise OSError(f"cannot encode {path}")
-        tmp.write_bytes(buf.tobytes())
-    return path

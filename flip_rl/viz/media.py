@@ -1,0 +1,41 @@
+"""Writing pictures and videos: RGB uint8 H×W×3 frames → PNG / mp4 (OpenCV's mp4v), atomically."""
+
+from __future__ import annotations
+
+import os
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from flip_rl.errors import InputError
+from flip_rl.io import atomic_path
+
+
+def write_mp4(path: str | os.PathLike, frames: list[np.ndarray], fps: int = 8) -> Path:
+    """Write RGB frames (each H×W×3 uint8, same size) as an mp4, atomically."""
+    path = Path(path)
+    if not frames:
+        raise InputError(f"cannot write video {path}: no frames")
+    h, w = frames[0].shape[:2]
+    with atomic_path(path) as tmp:
+        video_tmp = tmp.with_suffix(".mp4")
+        writer = cv2.VideoWriter(str(video_tmp), cv2.VideoWriter_fourcc(*"mp4v"), fps, (w, h))
+        if not writer.isOpened():
+            raise InputError(f"cannot write video {path} (OpenCV has no mp4v encoder here); use a .png")
+        for f in frames:
+            writer.write(cv2.cvtColor(np.ascontiguousarray(f), cv2.COLOR_RGB2BGR))
+        writer.release()
+        os.replace(video_tmp, tmp)
+    return path
+
+
+def write_png(path: str | os.PathLike, frame: np.ndarray) -> Path:
+    """One RGB frame (H×W×3 uint8) as a PNG, atomically."""
+    path = Path(path)
+    with atomic_path(path) as tmp:
+        ok, buf = cv2.imencode(".png", cv2.cvtColor(np.ascontiguousarray(frame), cv2.COLOR_RGB2BGR))
+        if not ok:
+            raise InputError(f"cannot encode PNG for {path}")
+        tmp.write_bytes(buf.tobytes())
+    return path
