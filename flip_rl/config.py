@@ -283,7 +283,9 @@ class PlannerConfig:
     num_inference_steps: int = 10  # sampling steps of the dynamics module while planning
     sampler: str = "ddim"  # ddim | dpmsolver | ddpm (ancestral, as the official FLIP planner, 500 steps)
     seed: int = 0  # base of the per-candidate seeds (batched and loop planners draw identical noise)
-    lazy_decode: bool = True  # decode only the frames the value reads for all candidates, full clips of kept ones
+    lazy_decode: bool = (
+        True  # decode only the frames the value reads for all candidates, full clips of kept ones
+    )
     amp_dtype: str = "none"  # none | bf16 | fp16: autocast of the module calls (bf16 is for GPUs)
     compile: bool = False  # torch.compile the modules' networks
     max_plan_steps: int = 64  # long-horizon eval: cap on planning steps per demo
@@ -380,7 +382,13 @@ PRESETS: dict[str, dict[str, Any]] = {
             "random_shift": 8,
             "train_timesteps": 100,
             "inference_steps": 16,  # the paper sampled with 500 steps; see README for steps vs quality
-            "train": {"steps": 100000, "batch_size": 64, "lr": 1e-4, "warmup_steps": 500, "ema_decay": 0.9999},
+            "train": {
+                "steps": 100000,
+                "batch_size": 64,
+                "lr": 1e-4,
+                "warmup_steps": 500,
+                "ema_decay": 0.9999,
+            },
         },
         "planner": {"beams": 4, "candidates": 4, "steps": 8, "num_inference_steps": 25, "amp_dtype": "bf16"},
         "eval": {"episodes_per_task": 50, "init_state_offset": 0},
