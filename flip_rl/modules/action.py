@@ -152,7 +152,7 @@ def check_action_inputs(td: TensorDictBase, shapes: ActionShapes, need_target: b
     check_finite(lang, LANGUAGE_EMBEDDING)
 
 
-class FlowTokenizer(nn.Module):
+class ActionTokenizer(nn.Module):
     """Embeds image history, query points, language (and, for the posterior, true flows) as D-wide tokens."""
 
     def __init__(self, cfg: ActionConfig, shapes: ActionShapes):
@@ -228,7 +228,7 @@ class FlowCVAE(TensorDictModuleBase):
         self.in_keys = [HISTORY_PIXELS, FLOW_POINTS, LANGUAGE_EMBEDDING]
         self.out_keys = [PRED_POINTS, PRED_SCALE, PRED_DIRECTION]
         d, steps = cfg.hidden, shapes.horizon - 1
-        self.tokenizer = FlowTokenizer(cfg, shapes)
+        self.tokenizer = ActionTokenizer(cfg, shapes)
         self.segment = nn.Parameter(torch.randn(5, d) * 0.02)  # query/flow, image, language, z, cls
         self.cls = nn.Parameter(torch.randn(1, 1, d) * 0.02)
         self.encoder = Transformer(d, cfg.enc_layers, cfg.heads, cfg.mlp_ratio)

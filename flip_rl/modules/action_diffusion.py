@@ -27,8 +27,8 @@ from flip_rl.modules.action import (
     PRED_SCALE,
     ActionContext,
     ActionShapes,
+    ActionTokenizer,
     FlowPrediction,
-    FlowTokenizer,
     check_action_inputs,
     flow_unit_px,
     rebuild_flow,
@@ -72,7 +72,7 @@ class FlowDiffusion(TensorDictModuleBase):
         self.in_keys = [HISTORY_PIXELS, FLOW_POINTS, LANGUAGE_EMBEDDING]
         self.out_keys = [PRED_POINTS, PRED_SCALE, PRED_DIRECTION]
         d, steps = cfg.hidden, shapes.horizon - 1
-        self.tokenizer = FlowTokenizer(cfg, shapes)
+        self.tokenizer = ActionTokenizer(cfg, shapes)
         self.segment = nn.Parameter(torch.randn(4, d) * 0.02)  # query, image, language, timestep
         self.sample_proj = nn.Linear(steps * SAMPLE_CHANNELS, d)
         self.time_mlp = Mlp(d, 1.0)
