@@ -144,7 +144,9 @@ def evaluate_long_horizon(
         real = rows.get(PIXELS)[1:]
         steps = min(math.ceil(real.shape[0] / shapes.horizon), cfg.planner.max_plan_steps)
         start = episode_start(rows, lang, shapes.history).to(wm.device)
-        real_values = real_clip_values(wm, real, shapes.horizon, lang)
+        real_values = real_clip_values(
+            wm, real[: steps * shapes.horizon], shapes.horizon, lang
+        )  # planned span
         entry: dict[str, Any] = {"episode": eid, "length": int(rows.shape[0]), "steps": steps, "methods": {}}
         for method in methods:
             t0 = time.perf_counter()
