@@ -33,3 +33,14 @@ def pixel_env():
     env = make_libero_env("libero_10", 0, image_size=SIZE, init_state_id=1, env_kwargs={"hard_reset": False})
     yield env
     env.close()
+
+
+@pytest.fixture(scope="module")
+def one_thread():
+    """Run a test module with one torch thread (heavy CPU tests on a shared 2-core machine)."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)

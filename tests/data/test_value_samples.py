@@ -19,13 +19,7 @@ from flip_rl.data.value_samples import (
 )
 from flip_rl.errors import InputError
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_clip_indices_end_at_the_step_and_pad_with_frame_zero():

@@ -12,13 +12,7 @@ from flip_rl.config import ValueConfig
 from flip_rl.errors import InputError
 from flip_rl.modules.value import STATE_VALUE, LIVValue, register_image_encoder
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 S, E = 32, 16

@@ -15,13 +15,7 @@ from flip_rl.errors import InputError
 from flip_rl.modules.value import LIVValue
 from flip_rl.objectives.value import LIVLoss, distinct_info_nce, log_mean_exp, vip_loss
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def small_cfg(**kw) -> ValueConfig:

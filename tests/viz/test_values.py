@@ -13,13 +13,7 @@ from flip_rl.data.toy_episodes import make_toy_store
 from flip_rl.errors import InputError
 from flip_rl.viz.values import cli, plot_value_curves
 
-
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_thread")
 
 
 def test_plot_writes_a_png(tmp_path):
