@@ -64,3 +64,15 @@ def write_text_atomic(path: str | os.PathLike, text: str) -> None:
     """Write ``text`` to ``path`` atomically."""
     with atomic_path(path) as tmp:
         tmp.write_text(text)
+
+
+def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Delete the temporary files a killed :func:`atomic_path` write of ``path`` left beside it
+    (``.<name>.*.tmp``); returns them. Only for a path no other process is writing right now."""
+    path = Path(path)
+    if not path.parent.is_dir():
+        return []
+    stale = sorted(p for p in path.parent.glob(f".{path.name}.*.tmp") if p.is_file())
+    for p in stale:
+        p.unlink(missing_ok=True)
+    return stale

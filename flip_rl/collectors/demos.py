@@ -8,7 +8,9 @@ step (LIBERO's rule), at the step limit, or shortly after the expert has finishe
 episodes are re-rendered from their saved states at the requested size/views and appended to
 ``<out>/<task>_demo.hdf5``; failures go, labelled, to ``<out>/failures/<task>_failures.hdf5`` (same layout).
 Every append is atomic (copy, add, rename), so an interrupted run leaves complete files, and a rerun
-skips the init states already used (successes and failures) and adds only the missing episodes.
+skips the init states already used (successes and failures) and adds only the missing episodes; it also
+removes the temporary copies (``.<file>.*.tmp``) a run killed mid-append left (readers never list them).
+One collection per output file at a time.
 """
 
 from __future__ import annotations
@@ -29,6 +31,7 @@ from flip_rl.data.hdf5 import append_libero_hdf5, demo_names, episode_from_rows,
 from flip_rl.data.schema import ACTION, PIXELS, PROPRIO, SIM_STATE, SUCCESS
 from flip_rl.envs.experts.base import ScriptedExpert
 from flip_rl.errors import InputError
+from flip_rl.io import remove_stale_temporaries
 
 ExpertFactory = Callable[[str, int], ScriptedExpert]
 
@@ -163,6 +166,8 @@ def collect_task(
     out = Path(out)
     demo_path = out / f"{task.name}_demo.hdf5"
     fail_path = out / "failures" / f"{task.name}_failures.hdf5"
+    for path in (demo_path, fail_path):  # copies left by a run killed mid-append (never read as data)
+        remove_stale_temporaries(path)
     have = _num_demos(demo_path)
     need = max(0, episodes - have)
     summary = {

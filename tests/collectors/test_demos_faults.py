@@ -1,0 +1,87 @@
+"""SIGKILL `collect_demos` mid-episode and mid-append: the HDF5 files stay complete, temporary files are not
+taken for data, and a rerun adds exactly the missing episodes."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import h5py
+import pytest
+from collect_kill_worker import TASK, collect_kwargs, install_fake_success
+
+from flip_rl.annotate.pipeline import hdf5_files
+from flip_rl.collectors.demos import collect_demos
+from flip_rl.data.hdf5 import _expand, load_episodes, validate_libero_hdf5
+
+WORKER = Path(__file__).with_name("collect_kill_worker.py")
+
+
+def _kill_at(out: Path, moment: str, episodes: int, timeout: float = 240.0) -> None:
+    """Run the worker until it signals it reached ``moment``, then SIGKILL it."""
+    marker, log = out.parent / f"{moment}.marker", out.parent / f"{moment}.log"
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    with open(log, "w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, str(WORKER), str(out), str(marker), moment, str(episodes)],
+            env=env,
+            stdout=subprocess.DEVNULL,
+            stderr=err,
+        )
+        try:
+            t0 = time.monotonic()
+            while not marker.exists() and proc.poll() is None and time.monotonic() - t0 < timeout:
+                time.sleep(0.05)
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert marker.exists(), f"the worker never reached {moment}: {log.read_text()[-3000:]}"
+
+
+def _init_state_ids(path: Path) -> list[int]:
+    with h5py.File(path, "r") as f:
+        return [int(f["data"][d].attrs["init_state_id"]) for d in sorted(f["data"], key=lambda k: int(k[5:]))]
+
+
+@pytest.mark.parametrize(
+    "moment",
+    [
+        "mid_write",  # the harder case: killed inside an append (~17 s CPU, ~35 s wall on the loaded 2 cores)
+        pytest.param("mid_episode", marks=pytest.mark.slow),  # covered by mid_write's retried episode too
+    ],
+)
+def test_killed_collection_leaves_complete_files_and_resumes(tmp_path, monkeypatch, moment):
+    out = tmp_path / "demos"
+    demo = out / f"{TASK}_demo.hdf5"
+    fails = out / "failures" / f"{TASK}_failures.hdf5"
+    _kill_at(out, moment, episodes=3)
+
+    # what the kill left: complete files holding complete episodes only (stand-in successes are 4 steps)
+    summary = validate_libero_hdf5(demo)
+    done = len(summary.demos)
+    assert 1 <= done < 3
+    with h5py.File(demo, "r") as f:
+        assert int(f["data"].attrs["num_demos"]) == done
+    for meta, rows in load_episodes(demo):
+        assert rows.batch_size[0] == 4 and bool(rows["success"][-1]) and meta["success"]
+    validate_libero_hdf5(fails)
+    temps = sorted(p.name for p in out.rglob(".*.tmp"))
+    if moment == "mid_write":
+        assert any(t.startswith(f".{demo.name}.") for t in temps), temps  # killed inside an append
+    # temporary copies are never taken for data by `flip-rl import` / `flip-rl annotate`
+    assert _expand([str(out)]) == [demo]
+    assert hdf5_files([out]) == [demo]
+
+    # the rerun adds exactly the missing episodes; the episode cut short is collected again
+    factory = install_fake_success(monkeypatch.setattr)
+    collect_demos("libero_10", [0], 3, out=out, **collect_kwargs(factory))
+    assert _init_state_ids(demo) == [4, 6, 8]
+    assert _init_state_ids(fails) == [3, 5, 7]
+    assert len(validate_libero_hdf5(demo).demos) == 3
+    assert not list(out.rglob(".*.tmp"))  # the killed run's temporary copies were removed
