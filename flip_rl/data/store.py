@@ -6,11 +6,13 @@
     batch = store.sample(32, split="train")   # TensorDict[32] in the model-sample layout (data/schema.py)
     rb = make_clip_buffer(path, history=2, future=8)   # the TorchRL TensorDictReplayBuffer underneath
 
-On disk (``path/``): ``store.json`` (meta, tasks, episodes; the only file whose rewrite commits an episode,
-written atomically), ``rows/`` (a TorchRL ``LazyMemmapStorage``: one memory-mapped row per step, schema
-keys), ``language.safetensors`` (the task × E embedding table: language is stored once per task, not per
-frame) and ``states/<episode>.npy`` (simulator states, when the episode had them; their size differs per
-scene, so they live beside the fixed-shape rows). Episodes are split into train/val when added: the first
+On disk (``path/``): ``store.json`` (meta, tasks, episodes; the only file whose rewrite commits an episode
+or a growth, written atomically; a kill at any moment leaves the store with its committed episodes only),
+``rows/`` (a TorchRL ``LazyMemmapStorage``: one memory-mapped row per step, schema keys; ``rows.<capacity>/``
+once the store grew past its first capacity, as store.json names it), ``language.safetensors`` (the
+task × E embedding table: language is stored once per task, not per frame) and ``states/<episode>.npy``
+(simulator states, when the episode had them; their size differs per scene, so they live beside the
+fixed-shape rows). One writer at a time. Episodes are split into train/val when added: the first
 ``val_episodes_per_task`` episodes of each task are held out (or pass ``split=``). Action-free videos are
 stored with ``action_mask`` False.
 """
@@ -128,6 +130,7 @@ class ClipStore:
                 f"{self.future}, {self.action_horizon}"
             )
         self._storage: LazyMemmapStorage | None = None
+        self._committed_tasks = len(doc["tasks"])  # tasks in store.json (task_index adds in memory first)
         self._table: torch.Tensor | None = None
         self._samplers: dict[str | None, PaddedClipSampler] = {}
         self._encoder = None
@@ -282,8 +285,21 @@ class ClipStore:
         if self._storage is None:
             if len(self) == 0:
                 raise StoreError(f"store {self.path} is empty: add an episode first")
-            self._storage = self._load_storage(self.path / ROWS_DIR, self._doc["capacity"], len(self))
+            self._storage = self._load_storage(self.rows_dir, self._doc["capacity"], len(self))
         return self._storage
+
+    @property
+    def rows_dir(self) -> Path:
+        """The directory of the rows' memory maps: ``rows/``, or ``rows.<capacity>/`` once the store grew
+        (``store.json`` names it, so growing commits with the same atomic rewrite as an episode)."""
+        return self.path / self._doc.get("rows_dir", ROWS_DIR)
+
+    def _remove_stale_rows_dirs(self) -> None:
+        """Row directories store.json does not name: a growth a kill interrupted, or one already replaced."""
+        current = self.rows_dir.name
+        for p in self.path.glob(f"{ROWS_DIR}*"):
+            if p.is_dir() and p.name != current and (p.name == ROWS_DIR or p.name.startswith(ROWS_DIR + ".")):
+                shutil.rmtree(p, ignore_errors=True)
 
     @staticmethod
     def _load_storage(rows_dir: Path, capacity: int, length: int) -> LazyMemmapStorage:
@@ -299,7 +315,7 @@ class ClipStore:
         write_text_atomic(rows_dir / "storage_metadata.json", json.dumps(doc))
 
     def _ensure_capacity(self, needed: int, template: TensorDict) -> None:
-        rows_dir = self.path / ROWS_DIR
+        rows_dir = self.rows_dir
         cap = int(self._doc["capacity"])
         if self._storage is None and len(self) == 0:
             cap = max(cap, needed)
@@ -311,25 +327,26 @@ class ClipStore:
             return
         if needed <= cap:
             return
+        # copy the committed rows into a new directory, then commit it by rewriting store.json: a kill at any
+        # moment leaves store.json naming a complete directory (readers that mapped the old one keep it)
         new_cap = max(2 * cap, needed)
-        tmp_dir = self.path / f"{ROWS_DIR}.grow"
-        shutil.rmtree(tmp_dir, ignore_errors=True)
-        grown = LazyMemmapStorage(new_cap, scratch_dir=tmp_dir, existsok=True)
+        self._remove_stale_rows_dirs()
+        new_dir = self.path / f"{ROWS_DIR}.{new_cap}"
+        grown = LazyMemmapStorage(new_cap, scratch_dir=new_dir, existsok=True)
         old = self.storage
         n = len(self)
         for a in range(0, n, 256):
             b = min(a + 256, n)
             grown.set(range(a, b), old.get(slice(a, b)), set_cursor=False)
-        self._write_storage_metadata(tmp_dir, n)
+        self._write_storage_metadata(new_dir, n)
         self._storage = None
-        old_dir = self.path / f"{ROWS_DIR}.old"
-        shutil.rmtree(old_dir, ignore_errors=True)
-        os.replace(rows_dir, old_dir)
-        os.replace(tmp_dir, rows_dir)
         self._doc["capacity"] = new_cap
-        write_text_atomic(self.path / META_FILE, json.dumps(self._doc, indent=1))
-        shutil.rmtree(old_dir, ignore_errors=True)
-        self._storage = self._load_storage(rows_dir, new_cap, n)
+        self._doc["rows_dir"] = new_dir.name
+        # (tasks that task_index added for the episode being added are committed with that episode)
+        committed = {**self._doc, "tasks": self._doc["tasks"][: self._committed_tasks]}
+        write_text_atomic(self.path / META_FILE, json.dumps(committed, indent=1))
+        shutil.rmtree(rows_dir, ignore_errors=True)
+        self._storage = self._load_storage(new_dir, new_cap, n)
 
     # -- adding -------------------------------------------------------------------------------------
 
@@ -456,8 +473,9 @@ class ClipStore:
         }
         self._doc["episodes"].append(entry)
         self._doc["num_rows"] = start + t_len
-        self._write_storage_metadata(self.path / ROWS_DIR, start + t_len)
+        self._write_storage_metadata(self.rows_dir, start + t_len)
         write_text_atomic(self.path / META_FILE, json.dumps(self._doc, indent=1))  # commits the episode
+        self._committed_tasks = len(self._doc["tasks"])
         self._samplers.clear()
         return eid
 
