@@ -178,7 +178,8 @@ def main(argv: list[str] | None = None) -> int:
     built: dict[str, torch.nn.Module] = {"autoencoder": ae}
     frozen_ae = LatentAutoencoder(cfg.autoencoder, shapes.image_size).to(device)
     built["action"] = make_action_module(
-        cfg.action, ActionShapes(shapes.history, shapes.horizon, shapes.views, shapes.embedding_dim)
+        cfg.action,
+        ActionShapes(shapes.history, shapes.horizon, shapes.views, shapes.embedding_dim, shapes.image_size),
     ).to(device)
     built["dynamics"] = build_dynamics_module(cfg.dynamics, frozen_ae, dataclasses.asdict(shapes)).to(device)
     built["value"] = build_value_module(cfg.value, shapes.image_size, shapes.embedding_dim).to(device)

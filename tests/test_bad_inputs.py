@@ -84,7 +84,7 @@ FRAMES_NAN = (PRED_FUTURE_PIXELS, lambda x: _nan(x.float()), r"value frames.*fin
 VIDEO_SIZE = (FUTURE_PIXELS, _resize, r"video plan.*32")
 
 CASES = {
-    "action": [PIXELS_DTYPE, FLOW_NAN, LANG_DIM, LANG_NAN],
+    "action": [PIXELS_SIZE, PIXELS_DTYPE, FLOW_NAN, LANG_DIM, LANG_NAN],
     "dynamics": [PIXELS_SIZE, PIXELS_DTYPE, FLOW_NAN, LANG_DIM, LANG_NAN],
     "value": [FRAMES_SIZE, FRAMES_NAN, LANG_DIM, LANG_NAN],
     "policy": [PIXELS_SIZE, FLOW_NAN, LANG_DIM, LANG_NAN, VIDEO_SIZE],
@@ -134,7 +134,9 @@ def _write(path, config, module):
 def _checkpoints(tmp_path, cfg: FlipConfig, modules, tag: str):
     """One checkpoint per loader, written with the trainers' own config records."""
     wm = random_world_model(SHAPES, cfg)
-    shapes = ActionShapes(SHAPES.history, SHAPES.horizon, SHAPES.views, SHAPES.embedding_dim)
+    shapes = ActionShapes(
+        SHAPES.history, SHAPES.horizon, SHAPES.views, SHAPES.embedding_dim, SHAPES.image_size
+    )
     ae = wm.dynamics.autoencoder
     return {
         "action": _write(
@@ -198,3 +200,24 @@ def test_loader_rejects_weights_of_another_config(ckpts, name):
     (wide[name] / "meta.json").write_text(meta_good)  # narrow config record, wide weights
     with pytest.raises(CheckpointError, match=r"weights of 'ema' do not fit the model"):
         LOADERS[name](wide[name])
+
+
+def test_action_checkpoint_without_image_size_still_loads(ckpts, tmp_path):
+    """Checkpoints written before ActionShapes recorded the image size load (unchecked size); unknown
+    shape fields give a CheckpointError naming them."""
+    import json
+    import shutil
+
+    good, _ = ckpts
+    old = tmp_path / "old"
+    shutil.copytree(good["action"], old)
+    meta = json.loads((old / "meta.json").read_text())
+    assert meta["config"]["shapes"].pop("image_size") == SHAPES.image_size
+    (old / "meta.json").write_text(json.dumps(meta))
+    module = action_trainer.load_action_module(old)
+    assert module.shapes.image_size is None
+    assert action_trainer.load_action_module(good["action"]).shapes.image_size == SHAPES.image_size
+    meta["config"]["shapes"]["frame_rate"] = 20
+    (old / "meta.json").write_text(json.dumps(meta))
+    with pytest.raises(CheckpointError, match=r"action shapes .*frame_rate.* do not fit"):
+        action_trainer.load_action_module(old)

@@ -41,7 +41,7 @@ from flip_rl.config import ActionConfig
 from flip_rl.data.schema import FLOW_POINTS, HISTORY_PIXELS, LANGUAGE_EMBEDDING
 from flip_rl.errors import InputError
 from flip_rl.modules.blocks import PatchEmbed, Transformer, fourier_point_features, patchify, sincos_embed_2d
-from flip_rl.modules.checks import check_finite, check_last_dim
+from flip_rl.modules.checks import check_finite, check_last_dim, check_pixels
 
 PRED_POINTS = ("pred_flow", "points")
 PRED_SCALE = ("pred_flow", "scale")
@@ -58,6 +58,9 @@ class ActionShapes:
     horizon: int  # L, points per track (step 0 = the query point)
     views: int  # V
     embedding_dim: int  # E, language embedding width
+    # H = W of the image history, pixels (the store's meta image_size); None: not checked (checkpoints
+    # written before this field was recorded load with None)
+    image_size: int | None = None
 
 
 @dataclass
@@ -134,6 +137,7 @@ def check_action_inputs(td: TensorDictBase, shapes: ActionShapes, need_target: b
             f"action module: {HISTORY_PIXELS} is {tuple(pixels.shape)}; the model expects "
             f"h={shapes.history}, V={shapes.views}, 3 channels"
         )
+    check_pixels(pixels, f"action module: {HISTORY_PIXELS}", views=shapes.views, size=shapes.image_size)
     points = td.get(FLOW_POINTS, None)
     if points is None or points.dim() != 5 or points.shape[0] != b or points.shape[1] != v:
         got = None if points is None else tuple(points.shape)

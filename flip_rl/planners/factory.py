@@ -106,7 +106,8 @@ def random_world_model(shapes: WorldShapes, cfg: FlipConfig | None = None, seed:
     cfg = cfg if cfg is not None else FlipConfig()
     torch.manual_seed(seed)
     action = make_action_module(
-        cfg.action, ActionShapes(shapes.history, shapes.horizon, shapes.views, shapes.embedding_dim)
+        cfg.action,
+        ActionShapes(shapes.history, shapes.horizon, shapes.views, shapes.embedding_dim, shapes.image_size),
     )
     autoencoder = LatentAutoencoder(cfg.autoencoder, shapes.image_size)
     dynamics = build_dynamics_module(cfg.dynamics, autoencoder, dataclasses.asdict(shapes))

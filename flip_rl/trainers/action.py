@@ -44,6 +44,7 @@ def shapes_from_store(store: Any) -> ActionShapes:
         horizon=int(points.shape[2]),
         views=int(points.shape[1]),
         embedding_dim=int(lang.shape[-1]),
+        image_size=int(pixels.shape[-1]),
     )
 
 
@@ -150,7 +151,14 @@ def load_action_module(ckpt: str | Path, device: str | torch.device = "cpu") -> 
     if "action" not in saved or "shapes" not in saved:
         raise CheckpointError(f"{path}: not an action-module checkpoint (config has {sorted(saved)})")
     acfg = config_from_dict(ActionConfig, saved["action"])
-    module = make_action_module(acfg, ActionShapes(**saved["shapes"]))
+    try:
+        shapes = ActionShapes(**saved["shapes"])
+    except TypeError:
+        fields = [f.name for f in dataclasses.fields(ActionShapes)]
+        raise CheckpointError(
+            f"{path}: action shapes {saved['shapes']} do not fit this flip_rl's ActionShapes ({fields})"
+        ) from None
+    module = make_action_module(acfg, shapes)
     load_checkpoint(path, {"ema": module}, map_location=device)
     return module.to(device).eval()
 
