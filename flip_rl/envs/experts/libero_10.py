@@ -101,7 +101,9 @@ def _task_skills() -> dict[int, list[Skill]]:
             put_in(
                 "akita_black_bowl_1",
                 "white_cabinet_1_bottom_region",
-                (0.0, -0.05),  # the drawer's exposed front part
+                # centred on the drawer's exposed part (between its front wall and the cabinet): further
+                # out, the bowl tilts on the front wall and jams under the drawer above when closing
+                (0.0, -0.012),
                 grasp=bowl_rim_grasp,
                 exclude=("white_cabinet_1", "wine_rack_1"),
                 palm_above_rim=False,
