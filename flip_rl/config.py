@@ -47,6 +47,9 @@ class CollectConfig:
     max_steps: int = 1000  # step limit of one expert episode (LIBERO-10 demos run ~300-700 steps)
     steps_after_finished: int = 20  # end a failing episode this many steps after the expert's plan ended
     frames_per_batch: int = 64  # polling granularity of the TorchRL collector (whole episodes are yielded)
+    # "mp": TorchRL's multi-process collectors on this machine; "ray": torchrl's RayCollector, one Ray actor
+    # per worker (pip install flip-rl[ray]; joins the cluster of $RAY_ADDRESS, else starts Ray locally)
+    backend: str = "mp"
 
 
 @dataclass
@@ -298,6 +301,9 @@ class EvalConfig:
 
     episodes_per_task: int = 2
     init_state_offset: int = 40  # evaluate on init states the demos did not use
+    # step limit of one closed-loop episode (0: env.max_episode_steps). Tiny: the experts need ~280-300
+    # steps on tasks 0/1, and each 8 steps cost a planning call, so 400 keeps an episode to minutes on a CPU
+    max_episode_steps: int = 400
     video: bool = True
     plan_episodes: int = 2  # held-out demos of the long-horizon generation eval (`flip-rl plan`)
 
@@ -391,7 +397,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             },
         },
         "planner": {"beams": 4, "candidates": 4, "steps": 8, "num_inference_steps": 25, "amp_dtype": "bf16"},
-        "eval": {"episodes_per_task": 50, "init_state_offset": 0},
+        "eval": {"episodes_per_task": 50, "init_state_offset": 0, "max_episode_steps": 0},
     },
 }
 

@@ -85,7 +85,7 @@ def make_agent_env(cfg: FlipConfig, suite: str, task_id: int, image_size: int, i
         image_size=image_size,
         views=cfg.env.views,
         settle_steps=cfg.env.settle_steps,
-        max_episode_steps=cfg.env.max_episode_steps,
+        max_episode_steps=cfg.eval.max_episode_steps or cfg.env.max_episode_steps,
         antialias=cfg.env.antialias,
         init_state_mode="cycle",
         group_repeats=1,
