@@ -47,6 +47,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-state-offset", type=int, default=0)
     p.add_argument("--workers", type=int, default=1, help="processes (one LIBERO env each)")
     p.add_argument("--out", required=True, help="output folder; writes <out>/<task>_demo.hdf5")
+    _add_config_args(p)  # env.* and collect.* overrides, e.g. collect.backend=ray
 
     # -- import -----------------------------------------------------------------------------------
     p = sub.add_parser(

@@ -26,6 +26,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 
+from flip_rl.collectors.ray_backend import check_backend, make_ray_collector, require_ray
 from flip_rl.config import CollectConfig, EnvConfig
 from flip_rl.data.hdf5 import append_libero_hdf5, demo_names, episode_from_rows, libero_header
 from flip_rl.data.schema import ACTION, PIXELS, PROPRIO, SIM_STATE, SUCCESS
@@ -150,7 +151,9 @@ def collect_task(
     """Collect up to ``episodes`` successful demos of one task (module docstring). Returns a summary dict.
 
     ``workers > 1`` runs that many env processes through TorchRL's ``MultiAsyncCollector`` (each with
-    its own share of the init states); episodes are re-rendered and written here, in this process.
+    its own share of the init states); ``collect_cfg.backend="ray"`` runs ``workers`` Ray actors through
+    TorchRL's ``RayCollector`` instead (:mod:`flip_rl.collectors.ray_backend`). Episodes are re-rendered
+    and written here, in this process.
     """
     from torchrl.collectors import Collector
     from tqdm import tqdm
@@ -160,6 +163,9 @@ def collect_task(
 
     env_cfg = env_cfg or EnvConfig()
     collect_cfg = collect_cfg or CollectConfig()
+    backend = check_backend(collect_cfg.backend)
+    if backend == "ray":
+        require_ray()  # before any env is built
     if episodes < 0:
         raise InputError(f"--episodes must be >= 0, got {episodes}")
     task = get_task(suite, task_id)
@@ -177,6 +183,7 @@ def collect_task(
         "added": 0,
         "failures": 0,
         "attempts": 0,
+        "collector": None,
     }
     if need == 0:
         return summary
@@ -212,7 +219,11 @@ def collect_task(
         trajs_per_batch=1,
         traj_format="cat",
     )
-    if len(factories) == 1:
+    if backend == "ray":
+        collector = make_ray_collector(
+            factories, expert_action_policy(), frames_per_batch=collect_cfg.frames_per_batch
+        )
+    elif len(factories) == 1:
         collector = Collector(
             factories[0](), expert_action_policy(), auto_register_policy_transforms=False, **collector_kwargs
         )
@@ -220,6 +231,7 @@ def collect_task(
         from torchrl.collectors import MultiAsyncCollector
 
         collector = MultiAsyncCollector(factories, expert_action_policy(), **collector_kwargs)
+    summary["collector"] = type(collector).__name__
     renderer = StateRenderer(suite, task_id, image_size=image_size, views=views, antialias=env_cfg.antialias)
     info = _problem_info(task.bddl_file)
     header = libero_header(
@@ -325,9 +337,13 @@ def collect_demos(
 
 
 def cli_collect(args: argparse.Namespace) -> int:
-    """``flip-rl collect --suite S --task I [J ...] --episodes N --image-size P --views ... --out DIR``."""
+    """``flip-rl collect --suite S --task I [J ...] --episodes N --image-size P --views ... --out DIR
+    [env.* / collect.* overrides, e.g. collect.backend=ray]``."""
+    from flip_rl.config import load_config
+
     if args.image_size <= 0:
         raise InputError(f"--image-size must be positive, got {args.image_size}")
+    cfg = load_config(getattr(args, "preset", "tiny"), getattr(args, "overrides", None))
     files = collect_demos(
         args.suite,
         args.task,
@@ -337,6 +353,8 @@ def cli_collect(args: argparse.Namespace) -> int:
         args.out,
         init_state_offset=args.init_state_offset,
         workers=args.workers,
+        env_cfg=cfg.env,
+        collect_cfg=cfg.collect,
     )
     complete = all(_num_demos(f) >= args.episodes for f in files)
     return 0 if complete else 1
