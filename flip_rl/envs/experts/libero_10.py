@@ -9,6 +9,7 @@ import numpy as np
 
 from flip_rl.envs.experts.drawer import close_drawer
 from flip_rl.envs.experts.grasps import body_axis_grasp, bowl_rim_grasp, box_grasp, mug_rim_grasp
+from flip_rl.envs.experts.knob import turn_knob
 from flip_rl.envs.experts.motion import Actions, Motion
 from flip_rl.envs.experts.pick_place import pick_and_place
 from flip_rl.envs.experts.placements import into_region, onto_object, onto_site
@@ -66,6 +67,7 @@ BOOK_GRASP = partial(box_grasp, avoid=False)
 # the moka pot (8.2 cm) is wider than the open gripper: grasped near its narrower top (a weak attempt)
 MOKA_GRASP = body_axis_grasp
 COOK = "flat_stove_1_cook_region"
+STOVE_ON = 0.5  # LIBERO's FlatStove.turn_on: knob qpos >= 0.5 rad
 
 
 def _task_skills() -> dict[int, list[Skill]]:
@@ -94,9 +96,10 @@ def _task_skills() -> dict[int, list[Skill]]:
             put_on("porcelain_mug_1", "plate_1", grasp=mug_rim_grasp),
             put_on_site("chocolate_pudding_1", "living_room_table_plate_right_region"),
         ],
-        # Attempts without the articulation skills (stove knob, drawer, microwave door): the placement
-        # half only, so these tasks cannot succeed yet.
-        2: [put_on_site("moka_pot_1", COOK, grasp=MOKA_GRASP)],
+        2: [
+            lambda m: turn_knob(m, "flat_stove_1_button", until=STOVE_ON),
+            put_on_site("moka_pot_1", COOK, grasp=MOKA_GRASP),
+        ],
         3: [
             put_in(
                 "akita_black_bowl_1",
