@@ -316,6 +316,9 @@ class FlipConfig:
     run_dir: str = "runs/tiny"
     seed: int = 0
     device: str = "cpu"
+    # torch intra-op CPU threads (0: torch's default, one per core). 1 on the tiny preset: on a 2-core machine
+    # with anything else running, 2 OpenMP threads made an autoencoder step cost 5.4 s instead of 0.43 s
+    threads: int = 1
     env: EnvConfig = field(default_factory=EnvConfig)
     collect: CollectConfig = field(default_factory=CollectConfig)
     annotate: AnnotateConfig = field(default_factory=AnnotateConfig)
@@ -335,6 +338,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "paper": {
         "run_dir": "runs/paper",
         "device": "cuda",
+        "threads": 0,
         "env": {"image_size": 128, "tasks": list(range(10))},
         "collect": {"episodes_per_task": 50},
         "annotate": {"grid": 23, "horizon": 16},
@@ -423,6 +427,14 @@ def load_config(preset: str = "tiny", overrides: list[str] | None = None) -> Fli
     except ValidationError as e:
         raise ConfigError(f"bad value for {e.full_key!r}: {e.msg}") from None
     return OmegaConf.to_object(merged)
+
+
+def apply_threads(cfg: FlipConfig) -> None:
+    """Set torch's intra-op thread count from ``cfg.threads`` (a no-op at 0 or off the CPU)."""
+    import torch
+
+    if cfg.threads > 0 and str(cfg.device).startswith("cpu"):
+        torch.set_num_threads(cfg.threads)
 
 
 def config_to_dict(cfg: Any) -> dict[str, Any]:

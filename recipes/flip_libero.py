@@ -20,7 +20,7 @@ from typing import Any
 
 from omegaconf import OmegaConf
 
-from flip_rl.config import FlipConfig, config_to_dict, load_config
+from flip_rl.config import FlipConfig, apply_threads, config_to_dict, load_config
 from flip_rl.errors import InputError
 from flip_rl.io import write_text_atomic
 
@@ -136,6 +136,14 @@ def stage_report(run: Run) -> dict[str, Any]:
     return {"where": str(path)}
 
 
+def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
+    """A nested dict as {"a.b.c": value}."""
+    out: dict[str, Any] = {}
+    for k, v in d.items():
+        out.update(_flat(v, f"{prefix}{k}.") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
 def _plain(obj: Any) -> Any:
     """Dataclasses / tensors / paths → JSON-able values."""
     import dataclasses
@@ -202,10 +210,16 @@ def check_run_dir(run: Run) -> None:
     saved = run.dir / "config.json"
     current = config_to_dict(run.cfg)
     if saved.exists():
-        from flip_rl.trainers.checkpoint import config_mismatches
-
-        previous = json.loads(saved.read_text())
-        diffs = [d for d in config_mismatches(previous, current) if not d.startswith(("stages", "eval."))]
+        previous = _flat(json.loads(saved.read_text()))
+        now, defaults = _flat(current), _flat(config_to_dict(load_config(run.cfg.preset)))
+        diffs = [
+            f"{k}: the run has {previous.get(k, '<missing>')!r}, now {now.get(k, '<missing>')!r}"
+            for k in sorted(set(previous) | set(now))
+            if not k.startswith(("stages", "eval."))
+            and previous.get(k, "<missing>") != now.get(k, "<missing>")
+            # a field added to the config since the run was made, left at its default, is no difference
+            and not (k not in previous and now.get(k) == defaults.get(k))
+        ]
         if diffs:
             raise InputError(
                 f"run_dir {run.dir} was made with another config ({len(diffs)} differences, e.g. {diffs[0]}); "
@@ -215,14 +229,75 @@ def check_run_dir(run: Run) -> None:
     write_text_atomic(saved, json.dumps(current, indent=2))
 
 
+MODULES = ("autoencoder", "action", "dynamics", "value", "policy")
+
+
+def check_inputs(run: Run) -> None:
+    """Refuse, before any long work starts, what a later stage would trip over: a named file or folder that
+    does not exist, a store of another shape than the config's, a module checkpoint of another config."""
+    cfg = run.cfg
+    paths = {
+        "dynamics.autoencoder_ckpt": cfg.dynamics.autoencoder_ckpt,
+        "autoencoder.pretrained_path": cfg.autoencoder.pretrained_path,
+        "value.pretrained_path": cfg.value.pretrained_path,
+        "annotate.cotracker_path": cfg.annotate.cotracker_path,
+    }
+    if cfg.data.language_encoder != "minilm" and not cfg.data.language_encoder.startswith("hash:"):
+        paths["data.language_encoder"] = cfg.data.language_encoder
+    for key, value in paths.items():
+        if value and not Path(value).exists():
+            raise InputError(f"{key}={value}: no such file or folder")
+    store_doc = run.store / "store.json"
+    if store_doc.exists():
+        meta = json.loads(store_doc.read_text()).get("meta", {})
+        expected = {
+            "image_size": cfg.env.image_size,
+            "views": list(cfg.env.views),
+            "grid": cfg.annotate.grid,
+            "horizon": cfg.annotate.horizon,
+        }
+        diffs = [
+            f"{k}: store has {meta.get(k)!r}, config says {v!r}"
+            for k, v in expected.items()
+            if meta.get(k) != v
+        ]
+        if diffs:
+            raise InputError(
+                f"store {run.store} has another shape than the config ({'; '.join(diffs)}); "
+                "use another data.store=... or matching env/annotate settings"
+            )
+    from flip_rl.trainers.checkpoint import read_meta
+
+    sections = {name: config_to_dict(getattr(cfg, name)) for name in MODULES}
+    for name in MODULES:
+        ckpt = run.module_dir(name) / "ckpt"
+        if not (ckpt / "latest").exists():
+            continue
+        saved = read_meta(ckpt).get("config", {}).get(name, {})
+        current = sections[name]
+        diffs = [
+            f"{name}.{k}: checkpoint has {v!r}, config says {current[k]!r}"
+            for k, v in saved.items()
+            if k in current and k != "train" and current[k] != v
+        ]
+        if diffs:
+            raise InputError(
+                f"checkpoint {ckpt} was written for another config ({diffs[0]}"
+                + (f" and {len(diffs) - 1} more" if len(diffs) > 1 else "")
+                + f"); delete {run.module_dir(name)} to retrain, or use the config it was made with"
+            )
+
+
 def main(argv: list[str] | None = None) -> int:
     try:
         cfg, stages = parse_args(sys.argv[1:] if argv is None else argv)
         run = Run(cfg)
+        check_inputs(run)
         check_run_dir(run)
     except InputError as e:
         print(f"flip_libero: error: {e}", file=sys.stderr)
         return 2
+    apply_threads(cfg)
     print(f"flip_libero: preset={cfg.preset} run_dir={run.dir} stages={stages}")
     for stage in stages:
         if run.done(stage) is not None:

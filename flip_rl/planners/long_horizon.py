@@ -26,7 +26,7 @@ import torch
 from tensordict import TensorDict
 from tqdm import tqdm
 
-from flip_rl.config import FlipConfig, load_config
+from flip_rl.config import FlipConfig, apply_threads, load_config
 from flip_rl.data.schema import FLOW_POINTS, HISTORY_PIXELS, LANGUAGE_EMBEDDING, PIXELS, TASK_INDEX
 from flip_rl.errors import InputError
 from flip_rl.io import write_text_atomic
@@ -210,6 +210,7 @@ def cli_plan(args: argparse.Namespace) -> int:
     from flip_rl.data.store import ClipStore
 
     cfg = load_config(args.preset, list(args.overrides))
+    apply_threads(cfg)
     if args.episodes < 1:
         raise InputError(f"--episodes {args.episodes}: expected >= 1")
     if not Path(args.ckpt_dir).is_dir():

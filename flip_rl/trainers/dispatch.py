@@ -11,7 +11,7 @@ import importlib
 import json
 from pathlib import Path
 
-from flip_rl.config import load_config
+from flip_rl.config import apply_threads, load_config
 from flip_rl.errors import InputError
 
 
@@ -25,6 +25,7 @@ def _config(args: argparse.Namespace):
     if args.episodes is not None:
         overrides.append(f"eval.episodes_per_task={args.episodes}")
     cfg = load_config(args.preset, overrides)
+    apply_threads(cfg)
     if args.store is not None and not Path(args.store).exists():
         raise InputError(
             f"--store {args.store}: no such clip store (expected a directory made by `flip-rl annotate`)"
