@@ -425,7 +425,7 @@ def load_config(preset: str = "tiny", overrides: list[str] | None = None) -> Fli
     except (ConfigAttributeError, ConfigKeyError) as e:
         raise ConfigError(f"unknown config key: {e.full_key!r} (see flip_rl/config.py)") from None
     except ValidationError as e:
-        raise ConfigError(f"bad value for {e.full_key!r}: {e.msg}") from None
+        raise ConfigError(f"bad value for {e.full_key!r}: {str(e.msg).splitlines()[0]}") from None
     return OmegaConf.to_object(merged)
 
 
