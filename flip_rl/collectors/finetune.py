@@ -11,7 +11,9 @@ sampling the whole store (demos + rollouts). Success per round goes to ``ckpt_di
 
 Safety: the store is append-only (each episode commits atomically, existing rows are never rewritten),
 checkpoints are written atomically, and a round that fails part-way keeps every episode it committed;
-rerunning resumes at the next round (rounds already logged are skipped).
+rerunning skips the rounds already logged and redoes the unfinished one, reusing the episodes it stored
+(found by their ``source``) and collecting only the rest. Fine-tuning continues the network each
+checkpoint holds (the policy's variant and widths come from its checkpoint, not from ``cfg.policy``).
 """
 
 from __future__ import annotations
@@ -109,29 +111,43 @@ class SimAnnotator:
                 renderer.close()
 
 
-def _collect_round(
-    agent: ActingAgent,
-    make_env: Callable[[int], Any],
-    tasks: list[int],
-    episodes: int,
-) -> dict[int, list[tuple[dict[str, Any], TensorDict]]]:
-    """Per task: (result, trajectory) of ``episodes`` complete episodes."""
-    out: dict[int, list[tuple[dict[str, Any], TensorDict]]] = {}
-    for task_id in tasks:
-        env = make_env(task_id)
-        trajs: list[TensorDict] = []
-        try:
-            results = run_task(agent, env, episodes, desc=f"collect task{task_id}", keep=trajs)
-        finally:
-            env.close()
-        out[task_id] = list(zip(results, trajs, strict=True))
-    return out
+def _collect_task(
+    agent: ActingAgent, make_env: Callable[[int, int], Any], task_id: int, episodes: int, skip: int
+) -> list[tuple[dict[str, Any], TensorDict]]:
+    """(result, trajectory) of ``episodes`` complete episodes of one task; ``skip``: episodes of this round
+    already stored (the env starts that many init states later)."""
+    env = make_env(task_id, skip)
+    trajs: list[TensorDict] = []
+    try:
+        results = run_task(agent, env, episodes, desc=f"collect task{task_id}", keep=trajs)
+    finally:
+        env.close()
+    return list(zip(results, trajs, strict=True))
+
+
+def _stored_result(entry: dict[str, Any]) -> dict[str, Any]:
+    """The result of an episode a previous, interrupted run of this round already stored."""
+    return {
+        "init_state": entry.get("init_state"),
+        "success": bool(entry["success"]),
+        "length": int(entry["length"]),
+        "planning_seconds": 0.0,
+        "control_seconds": 0.0,
+        "env_seconds": 0.0,
+        "seconds": 0.0,
+        "resumed": True,
+    }
 
 
 def _continue_training(cfg: FlipConfig, name: str, store: Any, run_dir: Path, steps: int) -> dict[str, Any]:
     """Train module ``name`` for ``steps`` more steps from its latest checkpoint in ``run_dir``."""
     section = getattr(cfg, name)
     done = int(read_meta(run_dir / "ckpt")["step"]) if (run_dir / "ckpt" / "latest").exists() else 0
+    if name == "policy" and done:
+        from flip_rl.trainers.policy import policy_config_from_checkpoint
+
+        # continue the network that was trained (its variant, widths), not the config's defaults
+        section = policy_config_from_checkpoint(run_dir / "ckpt", section)
     section = dataclasses.replace(section, train=dataclasses.replace(section.train, steps=done + steps))
     module = importlib.import_module(f"flip_rl.trainers.{name}")
     summary = module.train(dataclasses.replace(cfg, **{name: section}), store, str(run_dir))
@@ -178,16 +194,29 @@ def finetune(
             # rebuilt every round so it acts with the weights the last round fine-tuned
             current = agent if agent is not None else make_agent(cfg, ckpt_dir / "policy", ckpt_dir)
             image_size = current.policy.dims.image_size
-            env_fn = make_env or (
-                lambda t, size=image_size: make_agent_env(cfg, suite, t, size, cfg.eval.init_state_offset)
-            )
+            if make_env is None:
+
+                def env_fn(t, skip, size=image_size):
+                    return make_agent_env(cfg, suite, t, size, cfg.eval.init_state_offset + skip)
+
+            else:
+
+                def env_fn(t, skip):
+                    return make_env(t)
+
             if annotate is None and own_annotator is None:
                 own_annotator = SimAnnotator(cfg, suite, image_size)
             annotator = annotate or own_annotator
-            collected = _collect_round(current, env_fn, list(cfg.env.tasks), cfg.eval.episodes_per_task)
-            added = []
-            for task_id, pairs in collected.items():
-                for i, (result, traj) in enumerate(pairs):
+            added, resumed, per_task = [], [], {}
+            for task_id in cfg.env.tasks:
+                # a rerun after a failure keeps what this round already stored and collects only the rest
+                prefix = f"rollout/r{r}/{suite}/{task_id}/"
+                stored = [e for e in store.episodes if str(e.get("source") or "").startswith(prefix)]
+                results = [_stored_result(e) for e in stored]
+                resumed += [e["episode"] for e in stored]
+                missing = cfg.eval.episodes_per_task - len(stored)
+                pairs = _collect_task(current, env_fn, task_id, missing, len(stored)) if missing > 0 else []
+                for i, (result, traj) in enumerate(pairs, start=len(stored)):
                     rows = annotator(rollout_rows(traj), task_id)
                     language = traj[LANGUAGE][0] if LANGUAGE in traj.keys() else None
                     eid = store.add_episode(
@@ -195,11 +224,13 @@ def finetune(
                         language=str(language) if language is not None else None,
                         success=result["success"],
                         split="train",
-                        source=f"rollout/r{r}/{suite}/{task_id}/{i}",
+                        source=f"{prefix}{i}",
                         init_state=result.get("init_state"),
                     )
                     added.append(eid)
-            summary = summarize({f"{suite}/{t}": [res for res, _ in p] for t, p in collected.items()})
+                    results.append(result)
+                per_task[f"{suite}/{task_id}"] = results
+            summary = summarize(per_task)
             trained = {}
             for name in modules:
                 steps = finetune_steps or max(1, getattr(cfg, name).train.steps // 4)
@@ -210,6 +241,7 @@ def finetune(
                 "ci95": summary["ci95"],
                 "tasks": summary["tasks"],
                 "episodes_added": added,
+                "episodes_resumed": resumed,
                 "store_rows": len(store),
                 "trained": trained,
             }

@@ -188,6 +188,27 @@ def _ckpt_path(ckpt_dir: str | Path) -> Path:
     return path
 
 
+def policy_config_from_checkpoint(
+    ckpt_dir: str | Path, cfg: PolicyConfig | None = None, runtime: tuple[str, ...] = RUNTIME_FIELDS
+) -> PolicyConfig:
+    """The checkpoint's network settings (variant, widths, ...) with the ``runtime`` fields taken from ``cfg``.
+
+    Continuing training (fine-tuning) or acting with a checkpoint must rebuild the network it was trained
+    with, whatever ``policy.*`` network fields the current config holds.
+    """
+    path = _ckpt_path(ckpt_dir)
+    desc = read_meta(path).get("config", {})
+    if "policy" not in desc or "dims" not in desc:
+        raise CheckpointError(f"{path}: not a policy checkpoint (config has {sorted(desc)})")
+    fields = dict(desc["policy"])
+    if cfg is not None:
+        fields.update({k: getattr(cfg, k) for k in runtime})
+    try:
+        return config_from_dict(PolicyConfig, fields)
+    except (TypeError, InputError) as e:
+        raise CheckpointError(f"{path}: policy config does not fit this version of flip_rl ({e})") from e
+
+
 def load_policy(
     ckpt_dir: str | Path, device: str | torch.device = "cpu", cfg: PolicyConfig | None = None
 ) -> PlanConditionedDiffusionPolicy:
@@ -197,18 +218,12 @@ def load_policy(
     from the checkpoint. The action normaliser statistics are restored from the weights.
     """
     path = _ckpt_path(ckpt_dir)
-    meta = read_meta(path)
-    desc = meta.get("config", {})
-    if "policy" not in desc or "dims" not in desc:
-        raise CheckpointError(f"{path}: not a policy checkpoint (config has {sorted(desc)})")
-    fields = dict(desc["policy"])
-    if cfg is not None:
-        fields.update({k: getattr(cfg, k) for k in RUNTIME_FIELDS if k != "train"})
+    desc = read_meta(path).get("config", {})
+    pcfg = policy_config_from_checkpoint(path, cfg, runtime=tuple(f for f in RUNTIME_FIELDS if f != "train"))
     try:
-        pcfg = config_from_dict(PolicyConfig, fields)
         dims = PolicyDims(**desc["dims"])
-    except (TypeError, InputError) as e:
-        raise CheckpointError(f"{path}: policy config does not fit this version of flip_rl ({e})") from e
+    except TypeError as e:
+        raise CheckpointError(f"{path}: policy dims do not fit this version of flip_rl ({e})") from e
     policy = PlanConditionedDiffusionPolicy(pcfg, dims)
     load_checkpoint(path, {"ema": policy}, map_location="cpu")
     policy.language_encoder_name = desc.get("language_encoder")  # None: not recorded (use the config's)

@@ -1,3 +1,4 @@
+import dataclasses
 import json
 
 import pytest
@@ -152,6 +153,44 @@ def test_failed_round_keeps_committed_episodes(setup):
         )
     assert len(ClipStore.open(tmp / "store", **SHAPE).episode_ids()) == n_eps + 1  # the first one stays
     assert not (tmp / "runs" / "finetune.json").exists()  # the round is not logged as done
+
+    # rerunning redoes round 0: the stored episode is reused, only the missing one is collected
+    log = finetune(
+        cfg,
+        str(tmp / "store"),
+        tmp / "runs",
+        1,
+        finetune_steps=1,
+        agent=agent,
+        make_env=lambda t: TransformedEnv(CountingEnv(length=5), InitTracker()),
+        annotate=static_tracks,
+    )
+    store = ClipStore.open(tmp / "store", **SHAPE)
+    assert len(store.episode_ids()) == n_eps + 2
+    sources = [e["source"] for e in store.episodes[n_eps:]]
+    assert sources == ["rollout/r0/libero_10/0/0", "rollout/r0/libero_10/0/1"]
+    (round0,) = log["rounds"]
+    assert round0["episodes_resumed"] == [n_eps] and round0["episodes_added"] == [n_eps + 1]
+    assert round0["tasks"]["libero_10/0"]["episodes"] == 2
+
+
+def test_finetune_continues_the_checkpointed_network_whatever_the_config(setup):
+    cfg, tmp, agent = setup
+    # the run was trained as dp, hidden 16; a config left at the defaults (fv, hidden 96) must not matter
+    other = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, variant="fv", hidden=32, depth=2))
+    log = finetune(
+        other,
+        str(tmp / "store"),
+        tmp / "runs",
+        1,
+        finetune_steps=2,
+        agent=agent,
+        make_env=lambda t: TransformedEnv(CountingEnv(length=5), InitTracker()),
+        annotate=static_tracks,
+    )
+    assert log["rounds"][0]["trained"]["policy"]["to_step"] == 5
+    policy = load_policy(tmp / "runs" / "policy")
+    assert policy.cfg.variant == "dp" and policy.cfg.hidden == 16
 
 
 def test_finetune_needs_a_policy_run(tmp_path):
