@@ -348,7 +348,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "layers_per_block": 2,
             "norm_num_groups": 32,
             "mid_attention": True,
-            "train": {"steps": 50000, "batch_size": 32, "lr": 1e-4, "ema_decay": 0.999},
+            "train": {"steps": 50000, "batch_size": 32, "lr": 1e-4, "ema_decay": 0.999, "device": "cuda"},
         },
         # CVAE-B (DESIGN.md): enc 6 / dec 8 layers, hidden 768, 8 heads, patch 8, lr 5e-5.
         # CVAE-S / CVAE-L are in ACTION_SIZES; select one with e.g. action.hidden=384 ... overrides.
@@ -371,7 +371,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "learn_sigma": True,
             "num_inference_steps": 25,
             "cache_latents": False,
-            "train": {"steps": 200000, "batch_size": 32, "lr": 1e-4, "ema_decay": 0.9999},
+            "train": {"steps": 200000, "batch_size": 32, "lr": 1e-4, "ema_decay": 0.9999, "device": "cuda"},
         },
         "value": {
             "conv_channels": [64, 128, 256, 256],

@@ -26,6 +26,7 @@ from flip_rl.metrics.video import psnr
 from flip_rl.modules.autoencoder import LatentAutoencoder, to_uint8
 from flip_rl.objectives.autoencoder import FRAMES, AutoencoderLoss
 from flip_rl.trainers.checkpoint import CheckpointError, CheckpointManager, load_checkpoint, read_meta
+from flip_rl.trainers.distributed import rank_seed
 from flip_rl.trainers.trainer import Trainer
 
 
@@ -84,7 +85,7 @@ def train(cfg: FlipConfig, store: Any, run_dir: str | Path, progress: bool = Tru
     acfg = cfg.autoencoder
     ae = LatentAutoencoder(acfg, image_size_of(store))
     run_dir = Path(run_dir)
-    gen = torch.Generator().manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(rank_seed(cfg.seed))  # each torchrun rank its own frames
     summary: dict[str, Any] = {"name": "autoencoder", "kind": acfg.kind}
 
     def validate(model: LatentAutoencoder) -> dict[str, float]:

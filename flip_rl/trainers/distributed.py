@@ -39,3 +39,9 @@ def is_main_process() -> bool:
 def barrier() -> None:
     if dist.is_available() and dist.is_initialized():
         dist.barrier()
+
+
+def rank_seed(seed: int) -> int:
+    """The seed of this process's sampling generator: ``seed`` on rank 0 (so a single process is unchanged),
+    a different one on every other torchrun rank, so that each rank draws its own samples."""
+    return int(seed) + 1000 * world_info()[0]

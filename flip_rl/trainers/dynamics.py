@@ -52,6 +52,7 @@ from flip_rl.modules.dynamics import (
 from flip_rl.objectives.dynamics import DynamicsLoss
 from flip_rl.trainers import autoencoder as ae_trainer
 from flip_rl.trainers.checkpoint import CheckpointError, load_checkpoint, read_meta
+from flip_rl.trainers.distributed import rank_seed
 from flip_rl.trainers.trainer import Trainer
 
 
@@ -174,7 +175,7 @@ def train(
     torch.manual_seed(cfg.seed)
     module = build_dynamics_module(dcfg, ae, shapes)
     loss = DynamicsLoss(module, dcfg)
-    gen = torch.Generator().manual_seed(cfg.seed)
+    gen = torch.Generator().manual_seed(rank_seed(cfg.seed))  # each torchrun rank its own clips
     if dcfg.cache_latents:
         cache = LatentClipCache(store, ae, "train", shapes["history"], shapes["horizon"], progress)
 

@@ -1,8 +1,10 @@
 """One training loop for every module: AdamW, EMA, grad clipping, checkpoints, TorchRL logger, resume.
 
 Under ``torchrun`` the loss module is wrapped in DistributedDataParallel (gloo on CPU, nccl on GPU):
-each rank draws ``batch_size // world_size`` samples itself (the sampler is then called as
-``sample_batch(n, rank)``), gradients are averaged, and only rank 0 logs, validates and writes checkpoints.
+each rank draws ``batch_size // world_size`` samples itself (a sampler that takes a second argument is
+called as ``sample_batch(n, rank)``; samplers with their own generator seed it with
+:func:`~flip_rl.trainers.distributed.rank_seed`), gradients are averaged, and only rank 0 logs, validates
+and writes checkpoints.
 
 The loop is deliberately explicit (as TorchRL's sota recipes): sample a batch, call the LossModule,
 sum its ``loss_*`` terms, step, update the EMA, log, validate, checkpoint. A non-finite loss term stops
@@ -12,6 +14,7 @@ training with an error naming the step and the term; the last good checkpoint st
 from __future__ import annotations
 
 import dataclasses
+import inspect
 import time
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -162,9 +165,9 @@ class Trainer:
 
     # -- loop --------------------------------------------------------------------------------------
     def _sample(self) -> TensorDictBase:
-        if self.world_size > 1:
+        if self.world_size > 1 and _takes_rank(self.sample_batch):
             return self.sample_batch(self.local_batch_size, self.rank)
-        return self.sample_batch(self.local_batch_size)
+        return self.sample_batch(self.local_batch_size)  # (rank-seeded: the global RNG, see train())
 
     def _lr(self) -> float:
         if self.cfg.warmup_steps and self.step < self.cfg.warmup_steps:
@@ -251,3 +254,14 @@ class Trainer:
             "val": val,
             "config": dataclasses.asdict(self.cfg),
         }
+
+
+def _takes_rank(sample_batch: Callable[..., Any]) -> bool:
+    """Whether ``sample_batch`` can be called as ``(batch_size, rank)``."""
+    try:
+        inspect.signature(sample_batch).bind(1, 0)
+    except TypeError:
+        return False
+    except ValueError:  # no signature (a builtin): assume the documented two-argument form
+        return True
+    return True

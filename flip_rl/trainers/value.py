@@ -27,6 +27,7 @@ from flip_rl.metrics.value import curve_metrics, success_auc
 from flip_rl.modules.value import LIVValue
 from flip_rl.objectives.value import LIVLoss
 from flip_rl.trainers.checkpoint import CheckpointError, load_checkpoint, read_meta
+from flip_rl.trainers.distributed import rank_seed
 from flip_rl.trainers.trainer import Trainer
 
 
@@ -158,7 +159,8 @@ def train(cfg: Any, store: Any, run_dir: str | Path) -> dict[str, Any]:
     tcfg = dataclasses.replace(vcfg.train, device=_device(cfg, vcfg))
     module = build_value_module(vcfg, image_size, embedding_dim)
     loss = LIVLoss(module, vcfg)
-    train_samples = LIVSubtrajectorySampler(store, "train", vcfg, seed=tcfg.seed)
+    # each torchrun rank its own sub-trajectories
+    train_samples = LIVSubtrajectorySampler(store, "train", vcfg, seed=rank_seed(tcfg.seed))
     try:
         val_samples = LIVSubtrajectorySampler(store, "val", vcfg, augment=False, seed=tcfg.seed + 1)
     except InputError:
