@@ -13,7 +13,7 @@ import numpy as np
 
 from flip_rl.envs.experts.clearance import clear_offset
 from flip_rl.envs.experts.controller import nearest_symmetric_yaw
-from flip_rl.envs.experts.geometry import body_subtree, collision_geoms
+from flip_rl.envs.experts.geometry import body_subtree, collision_geoms, geom_corners
 from flip_rl.envs.experts.params import GRIPPER
 from flip_rl.envs.experts.scene import Scene
 
@@ -109,3 +109,29 @@ def body_axis_grasp(scene: Scene, name: str, depth: float = 0.05) -> Grasp:
     return Grasp(
         pos=np.array([origin[0], origin[1], z]), yaw=closing_yaw(narrow_yaw), width=GRIPPER.max_opening
     )
+
+
+def mug_handle_grasp(scene: Scene, name: str, depth: float = 0.035) -> Grasp:
+    """Grasp a mug by the outer bar of its handle from above, fingers closing across the handle's
+    plane; the hand then stays on the handle's side of the cup (for side entries into a box).
+
+    Handle geoms are the collision geoms lying beyond the cup wall along the handle direction; the
+    fingertips go ``depth`` below the handle's top.
+    """
+    centre, radius, handle_dir = mug_body_and_handle(scene, name)
+    model, data = scene.sim.model._model, scene.sim.data._data
+    geoms = collision_geoms(model, body_subtree(model, scene.body_id(name)))
+    corners = geom_corners(model, data, geoms).reshape(len(geoms), 8, 3)
+    reach = (corners[:, :, :2] - centre) @ handle_dir  # (n, 8) distance along the handle direction
+    handle = reach.max(axis=1) > radius + 0.01
+    if not np.any(handle):
+        return mug_rim_grasp(scene, name)
+    outer = float(reach[handle].max())
+    top = float(corners[handle][:, :, 2].max())
+    xy = centre + handle_dir * (outer - 0.009)
+    z = top - depth + GRIPPER.fingertip_below_eef
+    side = np.array([-handle_dir[1], handle_dir[0]])
+    lateral = corners[handle][:, :, :2].reshape(-1, 2) @ side
+    width = float(lateral.max() - lateral.min())
+    yaw = closing_yaw(float(np.arctan2(side[1], side[0])))
+    return Grasp(pos=np.array([xy[0], xy[1], z]), yaw=yaw, width=width)

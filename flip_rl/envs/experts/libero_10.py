@@ -7,6 +7,7 @@ from functools import partial
 
 import numpy as np
 
+from flip_rl.envs.experts.door import close_door
 from flip_rl.envs.experts.drawer import close_drawer
 from flip_rl.envs.experts.grasps import body_axis_grasp, bowl_rim_grasp, box_grasp, mug_rim_grasp
 from flip_rl.envs.experts.knob import turn_knob
@@ -14,6 +15,7 @@ from flip_rl.envs.experts.motion import Actions, Motion
 from flip_rl.envs.experts.pick_place import pick_and_place
 from flip_rl.envs.experts.placements import into_region, onto_object, onto_site
 from flip_rl.envs.experts.plan_expert import PlanExpert
+from flip_rl.envs.experts.side_entry import put_through_opening
 
 Skill = Callable[[Motion], Actions]
 
@@ -118,12 +120,16 @@ def _task_skills() -> dict[int, list[Skill]]:
             put_on_site("moka_pot_2", COOK, (0.035, 0.055), grasp=MOKA_GRASP),
         ],
         9: [
-            put_in(
+            # through the open front (the microwave's ceiling is too low for the hand): by the handle,
+            # centred on the cavity (the region is wider than it), pushed in past the closing door
+            put_through_opening(
                 "white_yellow_mug_1",
                 "microwave_1_heating_region",
-                grasp=mug_rim_grasp,
+                offset_xy=(-0.035, 0.0),
+                must_clear=-0.01,
                 exclude=("microwave_1",),
-            )
+            ),
+            lambda m: close_door(m, "microwave_1_microjoint"),
         ],
         7: [
             put_in("alphabet_soup_1", BASKET, FIRST_IN_BASKET, CAN_GRASP),
