@@ -97,7 +97,9 @@ def make_agent_env(cfg: FlipConfig, suite: str, task_id: int, image_size: int, i
 
 
 def episode_frames(traj, agent: ActingAgent, scale: int = 2) -> list[np.ndarray]:
-    """RGB frames of one episode: every camera view, then the current plan's first view with its tracks."""
+    """RGB frames of one episode: every camera view, the current video plan's first view at the step executed,
+    and (when the plan has flows) the same plan frame under its flow tracks (the dots of a whole grid would
+    hide the plan if drawn on the only copy)."""
     from flip_rl.viz.plan_video import _hwc, draw_tracks
 
     pixels = traj.get(PIXELS)  # T×V×3×H×W
@@ -112,9 +114,9 @@ def episode_frames(traj, agent: ActingAgent, scale: int = 2) -> list[np.ndarray]
             video, flow = plans[plan_i]["video"], plans[plan_i].get("flow")
             j = min(since, video.shape[0] - 1)
             img = _hwc(video[j, 0], scale)
-            if flow is not None:
-                img = draw_tracks(img, flow[0].transpose(0, 1), j, scale)
             cols.append(img)
+            if flow is not None:
+                cols.append(draw_tracks(img.copy(), flow[0].transpose(0, 1), j, scale))
         frames.append(np.concatenate(cols, axis=1))
         since += 1
     return frames

@@ -1,3 +1,4 @@
+import numpy as np
 import pytest
 import torch
 from agent_fakes import CountingEnv, _agent
@@ -54,4 +55,7 @@ def test_episode_frames_show_views_and_plan():
     traj = torch.stack(steps)
     frames = episode_frames(traj, agent, scale=2)
     assert len(frames) == 10
-    assert frames[0].shape == (32, 3 * 32, 3)  # two camera views + the plan's first view, 2× upscaled
+    # two camera views + the plan's first view, clean and under its flow tracks, 2× upscaled
+    assert frames[0].shape == (32, 4 * 32, 3)
+    plan, tracked = frames[0][:, 64:96], frames[0][:, 96:]
+    assert not np.array_equal(plan, tracked)  # the tracks are drawn on the copy only
