@@ -32,7 +32,7 @@ from torchrl.envs.libs.libero import LiberoWrapper
 from flip_rl.envs.libero_tasks import LiberoTask, get_task, init_states
 from flip_rl.envs.observations import PROPRIO_DIM, proprio_from_raw_obs
 from flip_rl.envs.raw_env import make_raw_env
-from flip_rl.envs.rendering import set_antialias, upright
+from flip_rl.envs.rendering import render_context_for_this_thread, set_antialias, upright
 from flip_rl.errors import InputError
 
 DEFAULT_VIEWS = ("agentview", "robot0_eye_in_hand")
@@ -198,6 +198,7 @@ class FlipLiberoEnv(LiberoWrapper):
         env.sim.forward()
         obs = dict(env.env._get_observations(force_update=True))
         if self.views:
+            render_context_for_this_thread(env.sim)  # stepped from another thread (RayCollector actors)
             set_antialias(env.sim, self.antialias)  # no-op unless the context was rebuilt
             size = self._image_size
             for view in self.views:

@@ -67,6 +67,44 @@ def set_antialias(sim: Any, antialias: bool) -> bool:
     return changed
 
 
+def render_context_for_this_thread(sim: Any) -> bool:
+    """Make sure ``sim``'s offscreen render context belongs to the calling thread; returns True if it made one.
+
+    A MuJoCo EGL context is current in the thread that created it only: rendering from another thread
+    (``eglMakeCurrent`` there fails with EGL_BAD_ACCESS) returns noise, silently. An env built in one thread
+    and stepped in another - TorchRL's ``RayCollector`` builds it in its actor's constructor and steps it on
+    the actor's worker thread - therefore gets a new context (same device) in the stepping thread.
+    """
+    import threading
+
+    ctx = getattr(sim, "_render_context_offscreen", None)
+    if ctx is None:
+        return False
+    me = threading.get_ident()
+    owner = getattr(ctx, "flip_rl_thread", None)
+    if owner is None:  # first seen right after the reset that built it (FlipLiberoEnv._raw_reset)
+        ctx.flip_rl_thread = me
+        return False
+    if owner == me:
+        return False
+    from robosuite.utils.binding_utils import MjRenderContextOffscreen
+
+    # keep the old context referenced and never freed: robosuite would free it from this thread when the new
+    # one replaces it, and its eglReleaseThread() would release the new context here (it is left to the OS)
+    keep = ctx
+    if hasattr(keep.gl_ctx, "_context"):
+        keep.gl_ctx._context = None
+    fresh = MjRenderContextOffscreen(sim, device_id=ctx.device_id)  # registers itself with sim
+    fresh.flip_rl_thread, fresh.flip_rl_previous = me, keep
+    fresh.gl_ctx.make_current()
+    # what robosuite set on the old one: visual geoms only (group 0, collision meshes, hidden), frames, flags
+    fresh.vopt.geomgroup[:] = keep.vopt.geomgroup
+    fresh.vopt.sitegroup[:] = keep.vopt.sitegroup
+    fresh.vopt.flags[:] = keep.vopt.flags
+    fresh.vopt.frame = keep.vopt.frame
+    return True
+
+
 def upright(raw: np.ndarray) -> np.ndarray:
     """A MuJoCo/OpenGL-oriented image (row 0 at the bottom) → upright (row 0 at the top). Rows only."""
     return raw[::-1]
