@@ -22,7 +22,7 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from flip_rl.config import ActionConfig, config_from_dict
-from flip_rl.data.schema import FLOW_POINTS, HISTORY_PIXELS, LANGUAGE_EMBEDDING
+from flip_rl.data.schema import FLOW_POINTS, FLOW_VISIBLE, HISTORY_PIXELS, LANGUAGE_EMBEDDING
 from flip_rl.data.store import open_store
 from flip_rl.errors import InputError
 from flip_rl.io import write_text_atomic
@@ -183,4 +183,18 @@ def evaluate(cfg: Any, store: Any, ckpt: str | Path, out_dir: str | Path | None 
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         write_text_atomic(Path(out_dir) / "action_eval.json", json.dumps(result, indent=2))
+        result["flows_png"] = str(write_flow_comparison(module, batches[0], Path(out_dir) / "flows.png"))
     return result
+
+
+def write_flow_comparison(module: nn.Module, batch: TensorDictBase, path: Path, clips: int = 3) -> Path:
+    """A PNG of true vs sampled flows over the last history frame of the first ``clips`` clips of ``batch``."""
+    from flip_rl.viz.flows import flow_comparison
+    from flip_rl.viz.media import write_png
+
+    batch = batch[:clips]
+    with torch.no_grad():
+        pred = module.generate(batch, 1, generator=torch.Generator().manual_seed(0))[:, 0].cpu()
+    last = batch.get(HISTORY_PIXELS)[:, -1].cpu()  # N×V×3×H×W
+    image = flow_comparison(last, batch.get(FLOW_POINTS).float().cpu(), batch.get(FLOW_VISIBLE).cpu(), pred)
+    return write_png(path, image)

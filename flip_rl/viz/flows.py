@@ -77,6 +77,37 @@ def flow_frame(
     return np.concatenate(parts, 1)
 
 
+def _label(image: np.ndarray, text: str) -> np.ndarray:
+    out = np.ascontiguousarray(image).copy()
+    cv2.putText(out, text, (4, 14), cv2.FONT_HERSHEY_SIMPLEX, 0.45, (255, 255, 255), 1, cv2.LINE_AA)
+    return out
+
+
+def flow_comparison(
+    pixels: torch.Tensor,
+    true_points: torch.Tensor,
+    visible: torch.Tensor,
+    pred_points: torch.Tensor,
+    scale: int = 4,
+    gap: int = 4,
+) -> np.ndarray:
+    """Clips stacked vertically, each row [true flow | predicted flow] over the clip's last history frame.
+
+    pixels N×V×3×H×W uint8, true_points / pred_points N×V×L×K×2 (pixels), visible N×V×L×K → RGB image.
+    The predicted tracks are drawn where the true ones are visible (the model predicts no visibility).
+    """
+    rows = []
+    for i in range(pixels.shape[0]):
+        true = _label(flow_frame(pixels[i], true_points[i], visible[i], scale, gap), "true flow")
+        pred = _label(flow_frame(pixels[i], pred_points[i], visible[i], scale, gap), "predicted")
+        rows.append(np.concatenate([true, np.full((true.shape[0], 3 * gap, 3), 255, np.uint8), pred], 1))
+    spacer = np.full((gap, rows[0].shape[1], 3), 255, np.uint8)
+    parts = [rows[0]]
+    for r in rows[1:]:
+        parts += [spacer, r]
+    return np.concatenate(parts, 0)
+
+
 def most_moving_frame(points: torch.Tensor, visible: torch.Tensor) -> int:
     """Index of the frame whose visible tracks move most (mean end displacement): T×V×L×K×2, T×V×L×K."""
     disp = (points[:, :, -1] - points[:, :, 0]).norm(dim=-1)  # T×V×K

@@ -121,6 +121,8 @@ def test_recipe_end_to_end_artifacts(small_run):
         assert f"### {stage}" in report, stage
     import imageio.v3 as iio
 
+    from flip_rl.annotate.pipeline import read_video
+
     pngs = list(run_dir.rglob("*.png"))
     assert (run_dir / "training_curves.png") in pngs
     for png in pngs:
@@ -130,7 +132,7 @@ def test_recipe_end_to_end_artifacts(small_run):
     mp4s = list(run_dir.rglob("*.mp4"))
     assert any("plan_eval" in str(p) for p in mp4s) and any("eval/videos" in str(p) for p in mp4s)
     for mp4 in mp4s:
-        frames = iio.imread(mp4)
+        frames = read_video(mp4)
         assert frames.ndim == 4 and frames.shape[0] >= 2 and frames.std() > 1.0, mp4
 
     closed_loop = json.loads((run_dir / "eval" / "closed_loop.json").read_text())

@@ -9,7 +9,7 @@ import pytest
 from flip_rl.cli import main
 from flip_rl.data.store import write_synthetic_store
 from flip_rl.errors import InputError
-from flip_rl.viz.flows import direction_colours, draw_flow
+from flip_rl.viz.flows import direction_colours, draw_flow, flow_comparison
 
 
 def test_direction_colours_differ_by_direction_and_still_points_are_marked() -> None:
@@ -50,3 +50,25 @@ def test_cli_writes_png_and_mp4(tmp_path, capsys) -> None:
         from flip_rl.viz.flows import render_episode_flows
 
         render_episode_flows(store.episode(0), tmp_path / "x.png", frame=99)
+
+
+def test_flow_comparison_puts_true_and_predicted_side_by_side() -> None:
+    import torch
+
+    n, v, length, k, size = 2, 2, 4, 9, 16
+    pixels = torch.full((n, v, 3, size, size), 100, dtype=torch.uint8)
+    grid = (
+        torch.stack(torch.meshgrid(torch.arange(3.0), torch.arange(3.0), indexing="xy"), -1).reshape(k, 2) * 5
+        + 2
+    )
+    still = grid.expand(n, v, length, k, 2).clone()
+    moving = still.clone()
+    moving[..., 0] += torch.arange(length).float()[:, None] * 2  # every point moves right
+    visible = torch.ones(n, v, length, k, dtype=torch.bool)
+    image = flow_comparison(pixels, moving, visible, still, scale=4, gap=4)
+    row_h, view_w = size * 4, size * 4
+    assert image.shape == (n * row_h + (n - 1) * 4, 2 * (v * view_w + (v - 1) * 4) + 12, 3)
+    true_half, pred_half = image[:row_h, : v * view_w + 4], image[:row_h, -(v * view_w + 4) :]
+    # the moving (true) tracks are drawn in colour, the still (predicted) ones as grey dots only
+    saturation = lambda im: im.max(-1).astype(int) - im.min(-1).astype(int)  # noqa: E731
+    assert (saturation(true_half[20:]) > 60).sum() > 10 * (saturation(pred_half[20:]) > 60).sum()
