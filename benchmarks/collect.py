@@ -6,8 +6,9 @@ Settings: ``Collector`` (1 env, this process), ``MultiSyncCollector`` and ``Mult
 processes), each without cameras (physics only) and with two 64-px views. The policy follows the scripted
 expert of the task (``--actions expert``, the expert runs inside the env) or takes random actions. The rate
 counts the ``--steps`` frames after the first batch (env construction and worker start-up excluded; they are
-printed separately). With ``ray`` importable, torchrl's ``RayCollector`` (2 remote collectors) is timed
-too; otherwise a skip line says so (``pip install flip_rl[ray]``).
+printed separately). With ``ray`` importable, torchrl's ``RayCollector`` (2 Ray actors, set up as
+``collect.backend=ray`` does: :func:`flip_rl.collectors.ray_backend.make_ray_collector`) is timed too;
+otherwise a skip line says so (``pip install flip_rl[ray]``).
 """
 
 from __future__ import annotations
@@ -74,10 +75,15 @@ def time_collector(kind: str, factory: BenchEnvFactory, steps: int, frames_per_b
         col = cls([factory, factory], _policy(factory.expert), **common)
         workers = 2
     elif kind == "RayCollector":
-        from torchrl.collectors.distributed import RayCollector
+        from flip_rl.collectors.ray_backend import make_ray_collector
 
-        col = RayCollector(
-            [factory, factory], _policy(factory.expert), num_collectors=2, **common, sync=False
+        # flip_rl's RayCollector set-up (collect.backend=ray): local Ray, CPU actors, first-ready batches
+        col = make_ray_collector(
+            [factory, factory],
+            _policy(factory.expert),
+            frames_per_batch=frames_per_batch,
+            trajs_per_batch=None,
+            total_frames=common["total_frames"],
         )
         workers = 2
     else:
