@@ -40,7 +40,8 @@ class EnvConfig:
 class CollectConfig:
     """Scripted-expert demonstration collection."""
 
-    episodes_per_task: int = 4
+    # tiny: 3 demos per task (1 held out); collection + sim annotation are ~40 % of the default run's time
+    episodes_per_task: int = 3
     init_state_offset: int = 0
     workers: int = 1
     max_attempts_factor: int = 2  # try at most factor × episodes init states per task
@@ -279,11 +280,14 @@ class PlannerConfig:
 
     beams: int = 2
     candidates: int = 2
-    steps: int = 2
+    # planning steps (each L frames) per acting call; the policy uses the first L frames of the plan, and
+    # tiny plans one step ahead to keep a closed-loop episode to ~2 CPU minutes (paper: 8)
+    steps: int = 1
     replace_every: int = 1  # every this many steps the lowest-return beam is overwritten by the highest
     gamma: float = 0.98  # plans are scored by their discounted return sum_t gamma^t V(clip_t)
     use_value: bool = True  # False: FLIP-NV (candidates and the final beam picked at random)
-    num_inference_steps: int = 10  # sampling steps of the dynamics module while planning
+    # sampling steps of the dynamics module while planning (plan PSNR 21.2 dB at DDIM 5 vs 21.1 at 10: README)
+    num_inference_steps: int = 5
     sampler: str = "ddim"  # ddim | dpmsolver | ddpm (ancestral, as the official FLIP planner, 500 steps)
     seed: int = 0  # base of the per-candidate seeds (batched and loop planners draw identical noise)
     lazy_decode: bool = (
@@ -291,7 +295,7 @@ class PlannerConfig:
     )
     amp_dtype: str = "none"  # none | bf16 | fp16: autocast of the module calls (bf16 is for GPUs)
     compile: bool = False  # torch.compile the modules' networks
-    max_plan_steps: int = 64  # long-horizon eval: cap on planning steps per demo
+    max_plan_steps: int = 8  # long-horizon eval: cap on planning steps per demo (8 × L frames; paper 64)
     video_fps: int = 8  # long-horizon eval: mp4 frame rate
 
 
@@ -299,7 +303,7 @@ class PlannerConfig:
 class EvalConfig:
     """Closed-loop evaluation in LIBERO."""
 
-    episodes_per_task: int = 2
+    episodes_per_task: int = 1  # tiny: one closed-loop episode per task (~2-5 CPU minutes each)
     init_state_offset: int = 40  # evaluate on init states the demos did not use
     # step limit of one closed-loop episode (0: env.max_episode_steps). Tiny: the experts need ~280-300
     # steps on tasks 0/1, and each 8 steps cost a planning call, so 400 keeps an episode to minutes on a CPU
@@ -400,7 +404,14 @@ PRESETS: dict[str, dict[str, Any]] = {
                 "ema_decay": 0.9999,
             },
         },
-        "planner": {"beams": 4, "candidates": 4, "steps": 8, "num_inference_steps": 25, "amp_dtype": "bf16"},
+        "planner": {
+            "beams": 4,
+            "candidates": 4,
+            "steps": 8,
+            "num_inference_steps": 25,
+            "amp_dtype": "bf16",
+            "max_plan_steps": 64,
+        },
         "eval": {"episodes_per_task": 50, "init_state_offset": 0, "max_episode_steps": 0},
     },
 }
