@@ -70,8 +70,17 @@ def stage_collect(run: Run) -> dict[str, Any]:
         out=run.demos,
         init_state_offset=cfg.collect.init_state_offset,
         workers=cfg.collect.workers,
+        env_cfg=cfg.env,
+        collect_cfg=cfg.collect,
     )
-    return {"where": str(run.demos), "files": [str(f) for f in files]}
+    import h5py
+
+    demos = 0
+    for f in files:
+        with h5py.File(f, "r") as h:
+            demos += int(h["data"].attrs.get("num_demos", len(h["data"])))
+    made = f"{demos} expert demos of {len(files)} task(s)"
+    return {"where": str(run.demos), "made": made, "demos": demos, "files": [str(f) for f in files]}
 
 
 def stage_annotate(run: Run) -> dict[str, Any]:
@@ -79,7 +88,10 @@ def stage_annotate(run: Run) -> dict[str, Any]:
 
     cfg = run.cfg
     report = annotate_hdf5([run.demos], run.store, cfg.annotate, cfg.data, image_size=cfg.env.image_size)
-    return {"where": str(run.store), **_plain(report)}
+    made = f"{report.added} episodes ({report.frames} frames) annotated by the {cfg.annotate.tracker} tracker"
+    if report.skipped:
+        made += f", {report.skipped} already in the store"
+    return {"where": str(run.store), "made": made, **_plain(report)}
 
 
 def _train_stage(name: str) -> Callable[[Run], dict[str, Any]]:
@@ -89,7 +101,10 @@ def _train_stage(name: str) -> Callable[[Run], dict[str, Any]]:
         trainer = importlib.import_module(f"flip_rl.trainers.{name}")
         result = trainer.train(run.cfg, str(run.store), str(run.module_dir(name)))
         result = {k: v for k, v in result.items() if k not in ("history", "config")}
-        return {"where": str(run.module_dir(name) / "ckpt"), **_plain(result)}
+        made = f"{name} checkpoint at step {result.get('steps')}"
+        if result.get("first_loss") is not None and result.get("last_loss") is not None:
+            made += f" (loss {result['first_loss']:.4g} -> {result['last_loss']:.4g})"
+        return {"where": str(run.module_dir(name) / "ckpt"), "made": made, **_plain(result)}
 
     stage.__name__ = f"stage_train_{name}"
     stage.__doc__ = f"Train the {name} module on the store (resumes from its last checkpoint)."
@@ -105,7 +120,13 @@ def stage_evaluate_modules(run: Run) -> dict[str, Any]:
         trainer = importlib.import_module(f"flip_rl.trainers.{name}")
         mdir = run.module_dir(name)
         out[name] = _plain(trainer.evaluate(run.cfg, str(run.store), str(mdir / "ckpt"), out_dir=str(mdir)))
-    return {"where": str(run.dir), **out}
+    a, d, v, p = out["action"], out["dynamics"], out["value"], out["policy"]
+    made = (
+        f"held-out metrics: action ADE {a.get('ade_moving', float('nan')):.2f} px (moving points), "
+        f"dynamics PSNR {d.get('psnr_mean', float('nan')):.2f} dB (copy-last {d.get('copy_psnr_mean', float('nan')):.2f}), "
+        f"value Spearman {v.get('spearman', float('nan')):.2f}, policy action MSE {p.get('action_mse', float('nan')):.4f}"
+    )
+    return {"where": str(run.dir), "made": made, **out}
 
 
 def stage_plan(run: Run) -> dict[str, Any]:
@@ -118,7 +139,13 @@ def stage_plan(run: Run) -> dict[str, Any]:
     wm = load_world_model(run.dir, cfg.planner, cfg.device)
     out = run.dir / "plan_eval"
     results = evaluate_long_horizon(wm, store, cfg, cfg.eval.plan_episodes, out)
-    return {"where": str(out), "summary": _plain(results["summary"])}
+    summary = _plain(results["summary"])
+    made = f"long-horizon plans of {len(results['episodes'])} held-out episode(s), PSNR " + ", ".join(
+        f"{m} {r['psnr']:.2f} dB" for m, r in summary.items()
+    )
+    # the per-planning-step PSNR curves stay in plan_eval/metrics.json; the stage keeps the means
+    summary = {m: {k: v for k, v in r.items() if not k.startswith("psnr_step")} for m, r in summary.items()}
+    return {"where": str(out), "made": made, "summary": summary}
 
 
 def stage_eval(run: Run) -> dict[str, Any]:
@@ -126,14 +153,22 @@ def stage_eval(run: Run) -> dict[str, Any]:
 
     out = run.dir / "eval"
     result = evaluate_closed_loop(run.cfg, run.module_dir("policy") / "ckpt", run.dir, out_dir=out)
-    return {"where": str(out), **_plain(result)}
+    lo, hi = result["ci95"]
+    made = (
+        f"closed-loop success {result['successes']}/{result['episodes']} ({result['success_rate']:.0%}, "
+        f"95% CI {lo:.0%}-{hi:.0%}) of the {result['variant']} policy; videos in {out / 'videos'}"
+    )
+    result = {
+        k: v for k, v in result.items() if k != "per_episode"
+    }  # per-episode rows: eval/closed_loop.json
+    return {"where": str(out), "made": made, **_plain(result)}
 
 
 def stage_report(run: Run) -> dict[str, Any]:
     from flip_rl.viz.report import write_report
 
     path = write_report(run.dir)
-    return {"where": str(path)}
+    return {"where": str(path), "made": "the run report (metric tables, plots, videos)"}
 
 
 def _flat(d: dict[str, Any], prefix: str = "") -> dict[str, Any]:
@@ -314,7 +349,9 @@ def main(argv: list[str] | None = None) -> int:
             return 2
         result["seconds"] = round(time.perf_counter() - t0, 1)
         run.finish(stage, result)
-        print(f"[{stage}] made {result.get('made', result.get('where', ''))} in {result['seconds']} s")
+        print(
+            f"[{stage}] made {result.get('made', '')} -> {result.get('where', '')} in {result['seconds']} s"
+        )
     return 0
 
 

@@ -116,10 +116,12 @@ def write_report(run_dir: str | Path) -> Path:
         ]
     stages = sorted((run_dir / "stages").glob("*.json"), key=lambda p: p.stat().st_mtime)
     if stages:
-        lines += ["## Stages", "", "| stage | seconds | output |", "|---|---|---|"]
+        lines += ["## Stages", "", "| stage | seconds | made | output |", "|---|---|---|---|"]
         results = {p.stem: json.loads(p.read_text()) for p in stages}
         for name, r in results.items():
-            lines.append(f"| {name} | {_fmt(r.get('seconds', ''))} | `{r.get('where', '')}` |")
+            lines.append(
+                f"| {name} | {_fmt(r.get('seconds', ''))} | {r.get('made', '')} | `{r.get('where', '')}` |"
+            )
         lines.append("")
     else:
         results = {}
@@ -128,7 +130,7 @@ def write_report(run_dir: str | Path) -> Path:
         lines += ["## Training curves", "", f"![training curves]({curves.relative_to(run_dir)})", ""]
     lines += ["## Metrics", ""]
     for name, r in results.items():
-        body = {k: v for k, v in r.items() if k not in ("where", "seconds", "files")}
+        body = {k: v for k, v in r.items() if k not in ("where", "seconds", "files", "made")}
         if body:
             lines += section(name, body)
     pngs = sorted(p for p in run_dir.rglob("*.png") if p.name != "training_curves.png")
