@@ -198,7 +198,7 @@ class FlipLiberoEnv(LiberoWrapper):
         env.sim.forward()
         obs = dict(env.env._get_observations(force_update=True))
         if self.views:
-            render_context_for_this_thread(env.sim)  # stepped from another thread (RayCollector actors)
+            render_context_for_this_thread(env.sim)  # this scene's context, current in this thread
             set_antialias(env.sim, self.antialias)  # no-op unless the context was rebuilt
             size = self._image_size
             for view in self.views:

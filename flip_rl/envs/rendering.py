@@ -68,12 +68,14 @@ def set_antialias(sim: Any, antialias: bool) -> bool:
 
 
 def render_context_for_this_thread(sim: Any) -> bool:
-    """Make sure ``sim``'s offscreen render context belongs to the calling thread; returns True if it made one.
+    """Make ``sim``'s offscreen render context one of the calling thread's, and current; True if it made one.
 
-    A MuJoCo EGL context is current in the thread that created it only: rendering from another thread
-    (``eglMakeCurrent`` there fails with EGL_BAD_ACCESS) returns noise, silently. An env built in one thread
-    and stepped in another - TorchRL's ``RayCollector`` builds it in its actor's constructor and steps it on
-    the actor's worker thread - therefore gets a new context (same device) in the stepping thread.
+    Call before rendering. A MuJoCo EGL context is current in the thread that created it only: rendering from
+    another thread (``eglMakeCurrent`` there fails with EGL_BAD_ACCESS) returns noise, silently. An env built
+    in one thread and stepped in another - TorchRL's ``RayCollector`` builds it in its actor's constructor and
+    steps it on the actor's worker thread - therefore gets a new context (same device) in the stepping thread.
+    robosuite's ``render`` does not make its context current either, so with several scenes in one thread it
+    would draw with whichever context was made current last.
     """
     import threading
 
@@ -83,9 +85,9 @@ def render_context_for_this_thread(sim: Any) -> bool:
     me = threading.get_ident()
     owner = getattr(ctx, "flip_rl_thread", None)
     if owner is None:  # first seen right after the reset that built it (FlipLiberoEnv._raw_reset)
-        ctx.flip_rl_thread = me
-        return False
+        ctx.flip_rl_thread = owner = me
     if owner == me:
+        ctx.gl_ctx.make_current()
         return False
     from robosuite.utils.binding_utils import MjRenderContextOffscreen
 

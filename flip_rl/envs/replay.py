@@ -19,7 +19,14 @@ import numpy as np
 
 from flip_rl.envs.libero_tasks import get_task, resolve_bddl
 from flip_rl.envs.raw_env import make_raw_env
-from flip_rl.envs.rendering import camera_to_world, depth_to_metric, intrinsics, set_antialias, upright
+from flip_rl.envs.rendering import (
+    camera_to_world,
+    depth_to_metric,
+    intrinsics,
+    render_context_for_this_thread,
+    set_antialias,
+    upright,
+)
 from flip_rl.errors import InputError
 
 DEFAULT_VIEWS = ("agentview", "robot0_eye_in_hand")
@@ -144,6 +151,7 @@ class StateRenderer:
         """Render every view at ``state`` (or at the current state): upright rgb [, metric depth, geom ids]."""
         if state is not None:
             self.set_state(state)
+        render_context_for_this_thread(self.sim)  # this scene's GL context, current in this thread
         set_antialias(self.sim, self.antialias)  # no-op unless the context was rebuilt
         size = self.image_size
         out: dict[str, dict[str, np.ndarray]] = {}
