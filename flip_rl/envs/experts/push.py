@@ -54,7 +54,8 @@ def push_along(
     tips_dir = tilt_rot @ np.array([0.0, 0.0, -1.0])  # where the fingertips point
     start = np.asarray(contact, dtype=np.float64) - push_dir * PUSH_STANDOFF
     start = start - tips_dir * GRIPPER.fingertip_below_eef
-    yaw = nearest_symmetric_yaw(float(np.arctan2(-push_dir[0], push_dir[1])))  # close across the push
+    # fingers close across the push; of the two symmetric yaws, the one nearest the current one
+    yaw = nearest_symmetric_yaw(float(np.arctan2(-push_dir[0], push_dir[1])), reference=motion.yaw)
     motion.grip = CLOSE
     motion.note(name, f"contact={np.round(contact, 3)} tilt={tilt:.2f}")
     above = start.copy()
