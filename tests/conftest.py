@@ -1,6 +1,14 @@
-"""Shared LIBERO fixtures: building a LIBERO scene costs seconds, so tests share one per kind."""
+"""Shared fixtures: LIBERO scenes (building one costs seconds, so tests share one per kind), one torch
+thread, and SIGKILLing a worker process at a moment it marks."""
 
 from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
 
 import pytest
 
@@ -44,3 +52,30 @@ def one_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(n)
+
+
+def _kill_at_marker(argv: list[str], marker: Path, log: Path, timeout: float = 120.0) -> None:
+    """Run ``python argv...`` until it creates ``marker`` (the moment to test), then SIGKILL it.
+
+    Fails the test, with the worker's stderr, if the marker never appears within ``timeout`` seconds."""
+    env = {**os.environ, "OMP_NUM_THREADS": "1"}
+    with open(log, "w") as err:
+        proc = subprocess.Popen(
+            [sys.executable, *map(str, argv)], env=env, stdout=subprocess.DEVNULL, stderr=err
+        )
+        try:
+            t0 = time.monotonic()
+            while not marker.exists() and proc.poll() is None and time.monotonic() - t0 < timeout:
+                time.sleep(0.02)
+            proc.send_signal(signal.SIGKILL)
+            proc.wait(timeout=30)
+        finally:
+            if proc.poll() is None:
+                proc.kill()
+    assert marker.exists(), f"the worker never reached its marker {marker.name}: {log.read_text()[-3000:]}"
+
+
+@pytest.fixture
+def kill_at_marker():
+    """``kill_at_marker(argv, marker, log, timeout)``: see :func:`_kill_at_marker`."""
+    return _kill_at_marker

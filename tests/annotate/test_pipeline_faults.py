@@ -3,11 +3,6 @@ committed episodes only, and a rerun completes it to the same content as an unin
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -22,28 +17,6 @@ WORKER = Path(__file__).with_name("annotate_kill_worker.py")
 KEYS = (S.PIXELS, S.FLOW_POINTS, S.FLOW_VISIBLE, S.ACTION, S.PROPRIO, S.TASK_INDEX, S.SIM_STATE)
 
 
-def _kill_at(store: Path, moment: str, inputs: Path, timeout: float = 180.0) -> None:
-    marker, log = store.parent / f"{moment}.marker", store.parent / f"{moment}.log"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    with open(log, "w") as err:
-        proc = subprocess.Popen(
-            [sys.executable, str(WORKER), str(store), str(marker), moment, str(inputs)],
-            env=env,
-            stdout=subprocess.DEVNULL,
-            stderr=err,
-        )
-        try:
-            t0 = time.monotonic()
-            while not marker.exists() and proc.poll() is None and time.monotonic() - t0 < timeout:
-                time.sleep(0.05)
-            proc.send_signal(signal.SIGKILL)
-            proc.wait(timeout=30)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-    assert marker.exists(), f"the worker never reached {moment}: {log.read_text()[-3000:]}"
-
-
 def _assert_same_episodes(a: ClipStore, b: ClipStore, episodes) -> None:
     for e in episodes:
         ra, rb = a.episode(e), b.episode(e)
@@ -52,7 +25,7 @@ def _assert_same_episodes(a: ClipStore, b: ClipStore, episodes) -> None:
 
 
 @pytest.mark.parametrize("moment", ["grow_commit", "episode_commit"])
-def test_killed_annotation_keeps_committed_episodes_and_resumes(tmp_path, moment, one_thread):
+def test_killed_annotation_keeps_committed_episodes_and_resumes(tmp_path, moment, one_thread, kill_at_marker):
     inputs = tmp_path / "demos"
     inputs.mkdir()
     first, _ = write_inputs(inputs)
@@ -64,7 +37,8 @@ def test_killed_annotation_keeps_committed_episodes_and_resumes(tmp_path, moment
     # a store of the first file only (capacity: its frames), then a run over both files, killed
     store_path = tmp_path / "store"
     annotate_hdf5([first], store_path, CFG, DATA, progress=False)
-    _kill_at(store_path, moment, inputs)
+    marker, log = store_path.parent / f"{moment}.marker", store_path.parent / f"{moment}.log"
+    kill_at_marker([WORKER, store_path, marker, moment, inputs], marker, log, timeout=180.0)
 
     store = ClipStore.open(store_path)
     committed = 3 if moment == "episode_commit" else 2

@@ -3,11 +3,6 @@ taken for data, and a rerun adds exactly the missing episodes."""
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 import h5py
@@ -21,29 +16,6 @@ from flip_rl.data.hdf5 import _expand, load_episodes, validate_libero_hdf5
 WORKER = Path(__file__).with_name("collect_kill_worker.py")
 
 
-def _kill_at(out: Path, moment: str, episodes: int, timeout: float = 240.0) -> None:
-    """Run the worker until it signals it reached ``moment``, then SIGKILL it."""
-    marker, log = out.parent / f"{moment}.marker", out.parent / f"{moment}.log"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    with open(log, "w") as err:
-        proc = subprocess.Popen(
-            [sys.executable, str(WORKER), str(out), str(marker), moment, str(episodes)],
-            env=env,
-            stdout=subprocess.DEVNULL,
-            stderr=err,
-        )
-        try:
-            t0 = time.monotonic()
-            while not marker.exists() and proc.poll() is None and time.monotonic() - t0 < timeout:
-                time.sleep(0.05)
-            proc.send_signal(signal.SIGKILL)
-            proc.wait(timeout=30)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-    assert marker.exists(), f"the worker never reached {moment}: {log.read_text()[-3000:]}"
-
-
 def _init_state_ids(path: Path) -> list[int]:
     with h5py.File(path, "r") as f:
         return [int(f["data"][d].attrs["init_state_id"]) for d in sorted(f["data"], key=lambda k: int(k[5:]))]
@@ -52,11 +24,12 @@ def _init_state_ids(path: Path) -> list[int]:
 @pytest.mark.slow  # ~17 s CPU, 31-37 s wall each on the loaded 2 cores (the default suite has the cheaper
 # tests/data/test_hdf5_faults.py, a kill inside the same atomic append without LIBERO)
 @pytest.mark.parametrize("moment", ["mid_write", "mid_episode"])
-def test_killed_collection_leaves_complete_files_and_resumes(tmp_path, monkeypatch, moment):
+def test_killed_collection_leaves_complete_files_and_resumes(tmp_path, monkeypatch, moment, kill_at_marker):
     out = tmp_path / "demos"
     demo = out / f"{TASK}_demo.hdf5"
     fails = out / "failures" / f"{TASK}_failures.hdf5"
-    _kill_at(out, moment, episodes=3)
+    marker, log = out.parent / f"{moment}.marker", out.parent / f"{moment}.log"
+    kill_at_marker([WORKER, out, marker, moment, 3], marker, log, timeout=240.0)
 
     # what the kill left: complete files holding complete episodes only (stand-in successes are 4 steps)
     summary = validate_libero_hdf5(demo)

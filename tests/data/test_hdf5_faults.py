@@ -4,11 +4,6 @@ its complete episodes, the temporary copy is never listed as data, and appending
 
 from __future__ import annotations
 
-import os
-import signal
-import subprocess
-import sys
-import time
 from pathlib import Path
 
 from hdf5_append_kill_worker import episode, header
@@ -20,27 +15,10 @@ from flip_rl.io import remove_stale_temporaries
 WORKER = Path(__file__).with_name("hdf5_append_kill_worker.py")
 
 
-def test_killed_append_keeps_the_file_complete(tmp_path):
+def test_killed_append_keeps_the_file_complete(tmp_path, kill_at_marker):
     out = tmp_path / "demos"
     path, marker = out / "task_demo.hdf5", tmp_path / "marker"
-    env = {**os.environ, "OMP_NUM_THREADS": "1"}
-    with open(tmp_path / "log", "w") as err:
-        proc = subprocess.Popen(
-            [sys.executable, str(WORKER), str(path), str(marker)],
-            env=env,
-            stdout=subprocess.DEVNULL,
-            stderr=err,
-        )
-        try:
-            t0 = time.monotonic()
-            while not marker.exists() and proc.poll() is None and time.monotonic() - t0 < 120:
-                time.sleep(0.02)
-            proc.send_signal(signal.SIGKILL)
-            proc.wait(timeout=30)
-        finally:
-            if proc.poll() is None:
-                proc.kill()
-    assert marker.exists(), (tmp_path / "log").read_text()[-3000:]
+    kill_at_marker([WORKER, path, marker], marker, tmp_path / "log", timeout=120.0)
 
     s = validate_libero_hdf5(path)
     assert s.demos == ["demo_0", "demo_1"] and s.num_samples == [5, 6]  # the third append never happened
