@@ -26,9 +26,13 @@ from flip_rl.io import write_text_atomic
 RESULTS = Path(__file__).parent / "results" / "experts.md"
 
 
-def run_task(args: tuple[str, int, list[int], int, int]) -> dict:
-    """All episodes of one task in this process (one env): per-episode results and timings."""
-    suite, task_id, indices, max_steps, settle = args
+def run_task(args: tuple[str, int, list[int], int, int, int]) -> dict:
+    """All episodes of one task in this process (one env): per-episode results and timings.
+
+    Episode ``i`` resets with NumPy seed ``seed + i`` (it places the fixtures LIBERO's init states do
+    not hold, e.g. task 5's caddy), so every episode is reproducible on its own.
+    """
+    suite, task_id, indices, max_steps, settle, seed = args
     from flip_rl.envs.experts import make_expert
     from flip_rl.envs.experts.rollout import (
         EpisodeResult,
@@ -45,7 +49,9 @@ def run_task(args: tuple[str, int, list[int], int, int]) -> dict:
     episodes = []
     for i in indices:
         try:
-            r = run_expert_episode(env, expert, states[i], max_steps=max_steps, settle_steps=settle)
+            r = run_expert_episode(
+                env, expert, states[i], max_steps=max_steps, settle_steps=settle, seed=seed + i
+            )
         except Exception as err:  # an expert bug fails its episode, not the whole benchmark
             print(f"  task {task_id} init {i}: ERROR {type(err).__name__}: {err}", flush=True)
             r = EpisodeResult(success=False, held_success=False, length=0, total_steps=0, seconds=0.0)
@@ -84,6 +90,8 @@ def table(rows: list[dict], command: str, started: str, wall: float) -> str:
         "",
         f"Started {started} UTC; wall time {wall / 60:.1f} min. Success: LIBERO's rule (first successful "
         "step). Held: success still true after the expert released its last object and retreated. "
+        "Episode i resets with NumPy seed SEED + i (`--seed`, default 0): it places the jointless fixtures "
+        "LIBERO's init states do not hold (task 5's caddy, within 6 cm). "
         "Length: steps to the first success (all steps if never successful), after 20 unrecorded settle "
         "steps. s/episode includes the settle steps and the steps after the first success; the machine's "
         "2 cores were shared with other jobs, so times are upper bounds.",
@@ -110,6 +118,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--workers", type=int, default=1, help="processes, one env each (tasks split over them)")
     p.add_argument("--max-steps", type=int, default=1200)
     p.add_argument("--settle-steps", type=int, default=20)
+    p.add_argument(
+        "--seed", type=int, default=0, help="episode i resets with NumPy seed SEED + i (fixture placement)"
+    )
     p.add_argument("--out", type=Path, default=RESULTS)
     args = p.parse_args(argv)
     if args.init_states < 1 or args.workers < 1:
@@ -120,7 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     started = dt.datetime.now(dt.UTC).strftime("%Y-%m-%d %H:%M")
     t0 = time.perf_counter()
     indices = list(range(args.first_init_state, args.first_init_state + args.init_states))
-    jobs = [(args.suite, t, indices, args.max_steps, args.settle_steps) for t in args.tasks]
+    jobs = [(args.suite, t, indices, args.max_steps, args.settle_steps, args.seed) for t in args.tasks]
     rows: list[dict] = []
 
     def record(result: dict) -> None:

@@ -59,8 +59,17 @@ def make_state_env(suite: str, task_id: int, horizon: int = 10_000) -> Any:
     )
 
 
-def reset_to_init_state(env: Any, init_state: np.ndarray, settle_steps: int = 20) -> dict[str, np.ndarray]:
-    """Reset, load ``init_state`` and settle ``settle_steps`` no-op steps (gripper open); returns obs."""
+def reset_to_init_state(
+    env: Any, init_state: np.ndarray, settle_steps: int = 20, seed: int | None = None
+) -> dict[str, np.ndarray]:
+    """Reset, load ``init_state`` and settle ``settle_steps`` no-op steps (gripper open); returns obs.
+
+    LIBERO's init states hold only joint states: fixtures without joints (task 5's desk caddy) are
+    placed by robosuite's samplers from NumPy's global RNG on every reset, and stay where they were
+    drawn. ``seed`` seeds that RNG first, so an episode is reproducible.
+    """
+    if seed is not None:
+        np.random.seed(seed)
     env.reset()
     obs = env.set_init_state(init_state)
     for _ in range(settle_steps):
@@ -86,10 +95,14 @@ def run_expert_episode(
     max_steps: int = 1200,
     settle_steps: int = 20,
     until_finished: bool = True,
+    seed: int | None = None,
 ) -> EpisodeResult:
-    """Roll ``expert`` out from ``init_state``; with ``until_finished`` go on past the first success."""
+    """Roll ``expert`` out from ``init_state``; with ``until_finished`` go on past the first success.
+
+    ``seed``: see ``reset_to_init_state`` (the jointless fixtures' placement).
+    """
     start = time.perf_counter()
-    obs = reset_to_init_state(env, init_state, settle_steps)
+    obs = reset_to_init_state(env, init_state, settle_steps, seed=seed)
     expert.reset(env)
     first: int | None = None
     steps = 0
