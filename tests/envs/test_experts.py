@@ -149,6 +149,33 @@ def test_task_0_expert_succeeds_from_a_fixed_init_state():
     assert 0 < result.length <= result.total_steps <= 700
 
 
+def test_seeded_reset_fixes_the_caddy_and_task_5_places_the_book_from_init_state_15():
+    """LIBERO's init states do not hold task 5's jointless caddy: the reset seed places it. Init state 15
+    failed in every unseeded run before the book was aimed by its box centre and carried over the caddy."""
+    from flip_rl.envs.experts.rollout import (
+        libero_init_states,
+        make_state_env,
+        reset_to_init_state,
+        run_expert_episode,
+    )
+
+    env = make_state_env("libero_10", 5)
+    states = libero_init_states("libero_10", 5)
+    try:
+        caddy = env.env.sim.model.body_name2id("desk_caddy_1_main")
+
+        def caddy_xy(seed):
+            reset_to_init_state(env, states[15], settle_steps=0, seed=seed)
+            return env.env.sim.data.body_xpos[caddy][:2].copy()
+
+        assert np.array_equal(caddy_xy(15), caddy_xy(15))
+        assert not np.array_equal(caddy_xy(15), caddy_xy(16))
+        result = run_expert_episode(env, make_expert("libero_10", 5), states[15], max_steps=400, seed=15)
+    finally:
+        env.close()
+    assert result.success
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("task_id", [0, 1, 5, 7])
 def test_required_task_experts_over_several_init_states(task_id):

@@ -7,6 +7,7 @@ from functools import partial
 
 import numpy as np
 
+from flip_rl.envs.experts.controller import nearest_symmetric_yaw, rot_z
 from flip_rl.envs.experts.door import close_door
 from flip_rl.envs.experts.drawer import close_drawer
 from flip_rl.envs.experts.grasps import body_axis_grasp, bowl_rim_grasp, box_grasp, mug_rim_grasp
@@ -58,6 +59,33 @@ def put_on_site(name: str, site: str, offset_xy=(0.0, 0.0), grasp=box_grasp, exc
     return lambda m: pick_and_place(m, name, lambda s: onto_site(s, site, off), grasp, exclude)
 
 
+def put_in_centred(name: str, region: str, grasp=box_grasp) -> Skill:
+    """Into a region that fits the object closely (the caddy's back compartment, 5.6 × 12.4 cm, for
+    the 2.9 × 11 cm book): its *box centre*, not its body origin, goes to the region's centre.
+
+    The book's origin sits 1.2 cm from its box centre along its long side; aimed at the centre, the
+    origin pushed the book's end against the compartment's wall during the descent (init states 40,
+    47). The shift is the held object's centre-to-origin vector turned by the yaw ``place`` will turn
+    the hand by. The carry also clears the container: left out of the travel height, the caddy's rim
+    (6 mm above the hanging book) caught the book on the way and turned it in the grasp (init 15).
+    """
+
+    def skill(m: Motion) -> Actions:
+        def placement(s):
+            target = into_region(s, region, held=name)
+            box = s.box(name)
+            (narrow_yaw, _), _ = box.horizontal_axes()
+            aligned = narrow_yaw if target.align_yaw is None else target.align_yaw
+            turn = nearest_symmetric_yaw(m.yaw + (aligned - narrow_yaw)) - m.yaw
+            origin_from_centre = (s.pos(name) - box.center)[:2]
+            target.origin_xy = target.origin_xy + rot_z(turn)[:2, :2] @ origin_from_centre
+            return target
+
+        yield from pick_and_place(m, name, placement, grasp)
+
+    return skill
+
+
 BASKET = "basket_1_contain_region"
 # two objects in the basket: the first towards one corner, the second as far from it as the fingers
 # (closing along y, inside the rim) allow
@@ -86,14 +114,7 @@ def _task_skills() -> dict[int, list[Skill]]:
             put_on("porcelain_mug_1", "plate_1", grasp=mug_rim_grasp),
             put_on("white_yellow_mug_1", "plate_2", grasp=mug_rim_grasp),
         ],
-        5: [
-            put_in(
-                "black_book_1",
-                "desk_caddy_1_back_contain_region",
-                grasp=BOOK_GRASP,
-                exclude=("desk_caddy_1",),
-            )
-        ],
+        5: [put_in_centred("black_book_1", "desk_caddy_1_back_contain_region", BOOK_GRASP)],
         6: [
             put_on("porcelain_mug_1", "plate_1", grasp=mug_rim_grasp),
             put_on_site("chocolate_pudding_1", "living_room_table_plate_right_region"),
