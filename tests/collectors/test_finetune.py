@@ -71,6 +71,24 @@ def setup(tmp_path):
     return cfg, tmp_path, agent
 
 
+def _short_env(task_id: int) -> TransformedEnv:
+    return TransformedEnv(CountingEnv(length=5), InitTracker())
+
+
+def _round(cfg, tmp, agent, *, steps: int, annotate=static_tracks, make_env=_short_env) -> dict:
+    """One fine-tuning round on the stand-in env and annotator of this module."""
+    return finetune(
+        cfg,
+        str(tmp / "store"),
+        tmp / "runs",
+        1,
+        finetune_steps=steps,
+        agent=agent,
+        make_env=make_env,
+        annotate=annotate,
+    )
+
+
 def test_rollout_rows_label_actions_and_success():
     env = TransformedEnv(CountingEnv(length=20, success_at=5), InitTracker())
     traj = env.rollout(10, lambda td: td.set("action", torch.full((7,), 0.5)))
@@ -89,16 +107,7 @@ def test_finetune_appends_rollouts_and_keeps_existing_rows(setup):
     def make_env(task_id):
         return TransformedEnv(CountingEnv(length=6, success_at=4), InitTracker())
 
-    log = finetune(
-        cfg,
-        str(tmp / "store"),
-        tmp / "runs",
-        1,
-        finetune_steps=2,
-        agent=agent,
-        make_env=make_env,
-        annotate=static_tracks,
-    )
+    log = _round(cfg, tmp, agent, steps=2, make_env=make_env)
     after_store = ClipStore.open(tmp / "store", **SHAPE)
     assert len(after_store.episode_ids()) == n_eps + 2
     after = after_store.storage._storage[:n_rows]
@@ -115,16 +124,7 @@ def test_finetune_appends_rollouts_and_keeps_existing_rows(setup):
     assert [r["round"] for r in saved["rounds"]] == [0]
 
     # a second call continues with the next round
-    log = finetune(
-        cfg,
-        str(tmp / "store"),
-        tmp / "runs",
-        1,
-        finetune_steps=2,
-        agent=agent,
-        make_env=make_env,
-        annotate=static_tracks,
-    )
+    log = _round(cfg, tmp, agent, steps=2, make_env=make_env)
     assert [r["round"] for r in log["rounds"]] == [0, 1]
     assert read_meta(tmp / "runs" / "policy" / "ckpt")["step"] == 7
 
@@ -141,30 +141,12 @@ def test_failed_round_keeps_committed_episodes(setup):
 
     n_eps = len(ClipStore.open(tmp / "store", **SHAPE).episode_ids())
     with pytest.raises(RuntimeError, match="tracker crashed"):
-        finetune(
-            cfg,
-            str(tmp / "store"),
-            tmp / "runs",
-            1,
-            finetune_steps=1,
-            agent=agent,
-            make_env=lambda t: TransformedEnv(CountingEnv(length=5), InitTracker()),
-            annotate=flaky,
-        )
+        _round(cfg, tmp, agent, steps=1, annotate=flaky)
     assert len(ClipStore.open(tmp / "store", **SHAPE).episode_ids()) == n_eps + 1  # the first one stays
     assert not (tmp / "runs" / "finetune.json").exists()  # the round is not logged as done
 
     # rerunning redoes round 0: the stored episode is reused, only the missing one is collected
-    log = finetune(
-        cfg,
-        str(tmp / "store"),
-        tmp / "runs",
-        1,
-        finetune_steps=1,
-        agent=agent,
-        make_env=lambda t: TransformedEnv(CountingEnv(length=5), InitTracker()),
-        annotate=static_tracks,
-    )
+    log = _round(cfg, tmp, agent, steps=1)
     store = ClipStore.open(tmp / "store", **SHAPE)
     assert len(store.episode_ids()) == n_eps + 2
     sources = [e["source"] for e in store.episodes[n_eps:]]
@@ -178,16 +160,7 @@ def test_finetune_continues_the_checkpointed_network_whatever_the_config(setup):
     cfg, tmp, agent = setup
     # the run was trained as dp, hidden 16; a config left at the defaults (fv, hidden 96) must not matter
     other = dataclasses.replace(cfg, policy=dataclasses.replace(cfg.policy, variant="fv", hidden=32, depth=2))
-    log = finetune(
-        other,
-        str(tmp / "store"),
-        tmp / "runs",
-        1,
-        finetune_steps=2,
-        agent=agent,
-        make_env=lambda t: TransformedEnv(CountingEnv(length=5), InitTracker()),
-        annotate=static_tracks,
-    )
+    log = _round(other, tmp, agent, steps=2)
     assert log["rounds"][0]["trained"]["policy"]["to_step"] == 5
     policy = load_policy(tmp / "runs" / "policy")
     assert policy.cfg.variant == "dp" and policy.cfg.hidden == 16
