@@ -27,7 +27,7 @@ _HANDLERS: dict[str, str] = {
 
 
 def _add_config_args(p: argparse.ArgumentParser) -> None:
-    p.add_argument("--preset", default="tiny", help="named preset of flip_rl.config (tiny, paper)")
+    p.add_argument("--preset", default="tiny", help="named preset of flip_rl.config (tiny, cpu_hour, paper)")
     p.add_argument(
         "overrides", nargs="*", default=[], help="config overrides, key=value (e.g. action.train.steps=50)"
     )

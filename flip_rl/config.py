@@ -339,6 +339,20 @@ class FlipConfig:
 # Named presets: overrides of the dataclass defaults (which are ``tiny``).
 PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {},
+    # The largest settings measured to fit about an hour of this 2-core CPU when data, world model, three
+    # policies and their closed-loop evaluation run in two lanes (benchmarks/closed_loop_large.py): 16 demos
+    # per task, 3-20x the tiny training steps (the policy trains at ~14 steps/s here, the world model at 2-6),
+    # EMA 0.995-0.999 (horizons of 200-1000 steps), 4 closed-loop episodes per task
+    "cpu_hour": {
+        "run_dir": "runs/cpu_hour",
+        "collect": {"episodes_per_task": 16},
+        "autoencoder": {"train": {"steps": 1500, "ema_decay": 0.995}},
+        "action": {"train": {"steps": 3000, "ema_decay": 0.995}},
+        "dynamics": {"train": {"steps": 2000, "ema_decay": 0.995}},
+        "value": {"train": {"steps": 1000, "ema_decay": 0.995}},
+        "policy": {"train": {"steps": 8000, "ema_decay": 0.999}},
+        "eval": {"episodes_per_task": 4},
+    },
     "paper": {
         "run_dir": "runs/paper",
         "device": "cuda",

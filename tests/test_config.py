@@ -11,7 +11,10 @@ def test_presets_and_overrides():
     assert paper.data.history == 16
     cfg = load_config("tiny", ["env.tasks=[0,5]", "action.train.steps=7"])
     assert cfg.env.tasks == [0, 5] and cfg.action.train.steps == 7
-    assert set(PRESETS) >= {"tiny", "paper"}
+    assert set(PRESETS) >= {"tiny", "paper", "cpu_hour"}
+    hour = load_config("cpu_hour")
+    assert hour.policy.train.steps > tiny.policy.train.steps and hour.policy.train.lr == tiny.policy.train.lr
+    assert hour.env.image_size == tiny.env.image_size  # same data shapes as tiny: only more data and steps
 
 
 @pytest.mark.parametrize(
