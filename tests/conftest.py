@@ -1,5 +1,5 @@
 """Shared fixtures: LIBERO scenes (building one costs seconds, so tests share one per kind), one torch
-thread, and SIGKILLing a worker process at a moment it marks."""
+thread, scripted-expert episodes, and SIGKILLing a worker process at a moment it marks."""
 
 from __future__ import annotations
 
@@ -79,3 +79,21 @@ def _kill_at_marker(argv: list[str], marker: Path, log: Path, timeout: float = 1
 def kill_at_marker():
     """``kill_at_marker(argv, marker, log, timeout)``: see :func:`_kill_at_marker`."""
     return _kill_at_marker
+
+
+@pytest.fixture
+def expert_episodes():
+    """``run(task_id, init_state_indices, max_steps)`` → the LIBERO-10 scripted expert's episode results."""
+    from flip_rl.envs.experts import make_expert
+    from flip_rl.envs.experts.rollout import libero_init_states, make_state_env, run_expert_episode
+
+    def run(task_id: int, indices: list[int], max_steps: int) -> list:
+        env = make_state_env("libero_10", task_id)
+        states = libero_init_states("libero_10", task_id)
+        expert = make_expert("libero_10", task_id)
+        try:
+            return [run_expert_episode(env, expert, states[i], max_steps=max_steps) for i in indices]
+        finally:
+            env.close()
+
+    return run

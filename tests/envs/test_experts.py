@@ -131,20 +131,8 @@ def test_footprint_clearance_gap_and_overlap():
     assert footprint_clearance(np.zeros(2), axes, half, []) == np.inf
 
 
-def _episodes(task_id: int, indices: list[int]) -> list:
-    from flip_rl.envs.experts.rollout import libero_init_states, make_state_env, run_expert_episode
-
-    env = make_state_env("libero_10", task_id)
-    states = libero_init_states("libero_10", task_id)
-    expert = make_expert("libero_10", task_id)
-    try:
-        return [run_expert_episode(env, expert, states[i], max_steps=700) for i in indices]
-    finally:
-        env.close()
-
-
-def test_task_0_expert_succeeds_from_a_fixed_init_state():
-    (result,) = _episodes(0, [0])
+def test_task_0_expert_succeeds_from_a_fixed_init_state(expert_episodes):
+    (result,) = expert_episodes(0, [0], max_steps=700)
     assert result.success and result.held_success
     assert 0 < result.length <= result.total_steps <= 700
 
@@ -178,8 +166,8 @@ def test_seeded_reset_fixes_the_caddy_and_task_5_places_the_book_from_init_state
 
 @pytest.mark.slow
 @pytest.mark.parametrize("task_id", [0, 1, 5, 7])
-def test_required_task_experts_over_several_init_states(task_id):
-    results = _episodes(task_id, [1, 2, 3, 4])
+def test_required_task_experts_over_several_init_states(task_id, expert_episodes):
+    results = expert_episodes(task_id, [1, 2, 3, 4], max_steps=700)
     assert sum(r.success for r in results) >= 3
 
 

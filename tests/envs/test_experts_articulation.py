@@ -100,22 +100,9 @@ def test_opening_is_the_region_face_towards_the_object(start, entry, plane):
     np.testing.assert_allclose(total, [0.12, 0.085, 0.08])
 
 
-def _episodes(task_id: int, indices: list[int]) -> list:
-    from flip_rl.envs.experts import make_expert
-    from flip_rl.envs.experts.rollout import libero_init_states, make_state_env, run_expert_episode
-
-    env = make_state_env("libero_10", task_id)
-    states = libero_init_states("libero_10", task_id)
-    expert = make_expert("libero_10", task_id)
-    try:
-        return [run_expert_episode(env, expert, states[i], max_steps=900) for i in indices]
-    finally:
-        env.close()
-
-
 @pytest.mark.slow
 @pytest.mark.parametrize("task_id", [2, 3, 9])
-def test_articulated_task_experts_succeed_and_hold(task_id, one_thread):
-    results = _episodes(task_id, [0, 1, 2])
+def test_articulated_task_experts_succeed_and_hold(task_id, one_thread, expert_episodes):
+    results = expert_episodes(task_id, [0, 1, 2], max_steps=900)
     assert sum(r.success for r in results) >= 2
     assert sum(r.held_success for r in results) >= 2
