@@ -305,6 +305,9 @@ class PolicyConfig:
     global_condition: bool = False  # add the flattened observation tokens to the AdaLN condition
     image_patch: int = 8  # patch: patch size of the image encoder's stem
     image_tokens: int = 2  # patch: each image pooled to image_tokens × image_tokens tokens
+    # patch: avg (each cell of the grid averaged: position within a cell is lost) | attention (learned
+    # queries over all patches with their positions: where an object is reaches the tokens)
+    image_pool: str = "avg"
     point_freqs: int = 4  # Fourier frequencies of a flow track's start point
     video_stride: int = 2  # use every n-th frame of the video plan (its last frame always kept)
     use_flow_visibility: bool = False  # planner flows carry no visibility: off keeps train = act inputs

@@ -53,6 +53,7 @@ from flip_rl.errors import InputError
 from flip_rl.modules.blocks import (
     AdaLNZeroBlock,
     AdaLNZeroFinalLayer,
+    Attention,
     PatchEmbed,
     Transformer,
     fourier_point_features,
@@ -64,6 +65,7 @@ from flip_rl.modules.keypoint_encoder import ConvKeypointEncoder
 
 VARIANTS = ("dp", "f", "v", "fv")
 IMAGE_ENCODERS = ("keypoints", "patch")
+IMAGE_POOLS = ("avg", "attention")  # how the patch encoder pools its grid into image_tokens² tokens
 
 
 @dataclass
@@ -165,19 +167,28 @@ def random_shift(images: torch.Tensor, pad: int, generator: torch.Generator | No
 
 
 class ImageEncoder(nn.Module):
-    """Images (N×3×H×W in [-1, 1]) → N×(t·t)×D tokens: patch stem, two GroupNorm conv layers, average pool."""
+    """Images (N×3×H×W in [-1, 1]) → N×(t·t)×D tokens: patch stem, two GroupNorm conv layers, then a pool.
 
-    def __init__(self, dim: int, patch: int, tokens: int, image_size: int):
+    ``pool="avg"`` averages each cell of a t×t partition of the patch grid: what a cell holds survives, where
+    in the cell it is does not. ``pool="attention"`` gives each of the t·t output tokens a learned query that
+    attends over all patches with their 2-D position codes, so an object's position within the image (the
+    book relative to the fingers in the eye-in-hand view) reaches the token, as a spatial softmax would.
+    """
+
+    def __init__(self, dim: int, patch: int, tokens: int, image_size: int, pool: str = "avg", heads: int = 4):
         super().__init__()
         if image_size % patch:
             raise InputError(f"policy.image_patch={patch} must divide the image size {image_size}")
         grid = image_size // patch
         if tokens > grid:
             raise InputError(f"policy.image_tokens={tokens} exceeds the patch grid {grid}×{grid}")
+        if pool not in IMAGE_POOLS:
+            raise InputError(f"policy.image_pool={pool!r}; expected one of {IMAGE_POOLS}")
         groups = math.gcd(8, dim)
         self.stem = PatchEmbed(3, dim, patch)
         self.grid = grid
         self.tokens = tokens
+        self.pool = pool
         self.convs = nn.Sequential(
             nn.GroupNorm(groups, dim),
             nn.SiLU(),
@@ -187,12 +198,21 @@ class ImageEncoder(nn.Module):
             nn.Conv2d(dim, dim, 3, padding=1),
         )
         self.register_buffer("pos", sincos_embed_2d(tokens, tokens, dim), persistent=False)
+        if pool == "attention":
+            self.register_buffer("grid_pos", sincos_embed_2d(grid, grid, dim), persistent=False)
+            self.queries = nn.Parameter(torch.randn(tokens * tokens, dim) * 0.02)
+            self.pool_norm = nn.LayerNorm(dim)
+            self.pool_attn = Attention(dim, heads)
 
     def forward(self, images: torch.Tensor) -> torch.Tensor:
         n = images.shape[0]
         x = self.stem(images).transpose(1, 2).reshape(n, -1, self.grid, self.grid)
         x = x + self.convs(x)
-        x = F.adaptive_avg_pool2d(x, self.tokens).flatten(2).transpose(1, 2)
+        if self.pool == "attention":
+            patches = self.pool_norm(x.flatten(2).transpose(1, 2) + self.grid_pos)  # N×(g·g)×D
+            x = self.pool_attn(self.queries.expand(n, -1, -1), patches)
+        else:
+            x = F.adaptive_avg_pool2d(x, self.tokens).flatten(2).transpose(1, 2)
         return x + self.pos
 
 
@@ -222,7 +242,9 @@ class PolicyNetwork(nn.Module):
             )
             self.image_tokens = 1
         else:
-            self.image = ImageEncoder(d, cfg.image_patch, cfg.image_tokens, dims.image_size)
+            self.image = ImageEncoder(
+                d, cfg.image_patch, cfg.image_tokens, dims.image_size, pool=cfg.image_pool, heads=cfg.heads
+            )
             self.image_tokens = cfg.image_tokens**2
         self.view_embed = nn.Parameter(torch.zeros(dims.views, d))
         # token-type codes: 0 language, 1 proprio, 2 history image, 3 flow, 4 video

@@ -69,7 +69,12 @@ def row_stats(
 
 # network fields added after checkpoints were first written, with the value those checkpoints were built
 # with: an older checkpoint rebuilds the network it holds, whatever today's defaults are
-LEGACY_NETWORK_FIELDS = {"image_encoder": "patch", "global_condition": False, "normalize_proprio": False}
+LEGACY_NETWORK_FIELDS = {
+    "image_encoder": "patch",
+    "global_condition": False,
+    "normalize_proprio": False,
+    "image_pool": "avg",
+}
 
 
 def action_stats(store: Any, split: str = "train") -> tuple[torch.Tensor, torch.Tensor]:

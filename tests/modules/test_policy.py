@@ -7,6 +7,7 @@ from flip_rl.errors import InputError
 from flip_rl.modules.policy import (
     VARIANTS,
     ActionNormalizer,
+    ImageEncoder,
     PlanConditionedDiffusionPolicy,
     PolicyDims,
     build_policy,
@@ -101,6 +102,64 @@ def test_gradients_reach_every_condition_encoder():
         ("cross-attention", net.blocks[0].cross.to_kv.weight),
     ]:
         assert param.grad is not None and param.grad.abs().sum() > 0, name
+
+
+def _moved_patch_images():
+    """Two images: one bright 8×8 patch, then the same patch one patch further (away from the borders)."""
+    a = torch.full((1, 3, 64, 64), -1.0)
+    b = a.clone()
+    a[..., 16:24, 16:24] = 1.0
+    b[..., 24:32, 24:32] = 1.0
+    return a, b
+
+
+@pytest.mark.parametrize("pool", ["avg", "attention"])
+def test_image_encoder_shapes_and_gradients(pool):
+    enc = ImageEncoder(32, 8, 2, 64, pool=pool, heads=2)
+    x = torch.rand(5, 3, 64, 64, requires_grad=True) * 2 - 1
+    out = enc(x)
+    assert out.shape == (5, 4, 32)
+    out.square().mean().backward()
+    assert enc.stem.proj.weight.grad.abs().sum() > 0
+    if pool == "attention":
+        assert enc.queries.grad.abs().sum() > 0
+
+
+def test_average_pool_loses_where_in_a_cell_and_attention_pool_keeps_it():
+    torch.manual_seed(0)
+    a, b = _moved_patch_images()
+    with torch.no_grad():
+        avg = ImageEncoder(32, 8, 1, 64, pool="avg").eval()
+        attn = ImageEncoder(32, 8, 1, 64, pool="attention", heads=2).eval()
+        assert torch.allclose(avg(a), avg(b), atol=1e-5)  # translation-equivariant convs, then a sum
+        assert (attn(a) - attn(b)).abs().max() > 1e-3
+
+
+def test_attention_pool_learns_the_position_of_a_patch():
+    """Regress the bright patch's column from one pooled token: the attention pool can, the average cannot."""
+    torch.manual_seed(0)
+    cols = torch.arange(1, 7)  # patch columns, away from the borders so the convs see the same context
+    images = torch.full((len(cols), 3, 64, 64), -1.0)
+    for i, c in enumerate(cols):
+        images[i, :, 24:32, 8 * c : 8 * c + 8] = 1.0
+    target = (cols.float() - 3.5) / 2.5
+    errors = {}
+    for pool in ["avg", "attention"]:
+        enc = ImageEncoder(32, 8, 1, 64, pool=pool, heads=2)
+        head = torch.nn.Linear(32, 1)
+        opt = torch.optim.Adam([*enc.parameters(), *head.parameters()], lr=3e-3)
+        for _ in range(150):
+            opt.zero_grad()
+            loss = (head(enc(images)[:, 0]).squeeze(-1) - target).square().mean()
+            loss.backward()
+            opt.step()
+        errors[pool] = loss.item()
+    assert errors["attention"] < 0.05 < errors["avg"]
+
+
+def test_unknown_image_pool_is_rejected():
+    with pytest.raises(InputError, match="image_pool"):
+        ImageEncoder(32, 8, 2, 64, pool="max")
 
 
 def test_normalizer_round_trip_and_range():
