@@ -62,6 +62,16 @@ def tensors_crc(tensors: Mapping[str, torch.Tensor]) -> int:
     return crc & 0xFFFFFFFF
 
 
+def module_tensors(module: nn.Module, prefix: str = "") -> dict[str, torch.Tensor]:
+    """CPU copies of ``module``'s state, keys ``"<prefix><param>"`` (what a weights file holds)."""
+    return {f"{prefix}{k}": v.detach().cpu().contiguous().clone() for k, v in module.state_dict().items()}
+
+
+def write_weights(path: str | Path, tensors: Mapping[str, torch.Tensor]) -> None:
+    """Write ``tensors`` as a safetensors file whose header records their crc32 (see :func:`read_weights`)."""
+    save_file(dict(tensors), str(path), metadata={CRC_KEY: str(tensors_crc(tensors))})
+
+
 def _file_crc(path: Path) -> int:
     return zlib.crc32(path.read_bytes()) & 0xFFFFFFFF
 
@@ -151,9 +161,8 @@ class CheckpointManager:
             with atomic_dir(final) as tmp:
                 tensors = {}
                 for mname, module in modules.items():
-                    for k, v in module.state_dict().items():
-                        tensors[f"{mname}.{k}"] = v.detach().cpu().contiguous().clone()
-                save_file(tensors, str(tmp / WEIGHTS), metadata={CRC_KEY: str(tensors_crc(tensors))})
+                    tensors.update(module_tensors(module, f"{mname}."))
+                write_weights(tmp / WEIGHTS, tensors)
                 files = {}
                 if optimizers:
                     torch.save({k: o.state_dict() for k, o in optimizers.items()}, tmp / OPTIM)
