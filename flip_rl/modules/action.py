@@ -40,6 +40,7 @@ import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -48,7 +49,7 @@ from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
 from torch import nn
 
-from flip_rl.checkpoint import CheckpointError, checkpoint_dir, load_checkpoint, read_meta
+from flip_rl.checkpoint import CheckpointError
 from flip_rl.config import ActionConfig, config_from_dict
 from flip_rl.data.schema import (
     FLOW_POINTS,
@@ -70,6 +71,7 @@ from flip_rl.modules.blocks import (
     with_keys,
 )
 from flip_rl.modules.checks import check_finite, check_last_dim, check_pixels
+from flip_rl.modules.pretrained import Pretrained
 
 PRED_POINTS = PRED_FLOW_POINTS
 PRED_SCALE = PRED_FLOW_SCALE
@@ -270,7 +272,36 @@ class ActionTokenizer(nn.Module):
         return ctx.query + self.flow_proj(rel).flatten(1, 2)
 
 
-class FlowCVAE(TensorDictModuleBase):
+class PretrainedActionModule(Pretrained):
+    """``save_pretrained`` / ``from_pretrained`` of the action modules (:class:`FlowCVAE`,
+    ``FlowDiffusion``): the config names the variant, so ``PretrainedActionModule.from_pretrained`` rebuilds
+    either; ``FlowCVAE.from_pretrained`` refuses a diffusion module's directory."""
+
+    pretrained_kind = "an action-module"
+    pretrained_keys = ("action", "shapes")
+    cfg: ActionConfig
+    shapes: ActionShapes
+
+    def pretrained_config(self) -> dict[str, Any]:
+        """The ActionConfig less its training settings and the data shapes, as a checkpoint's record."""
+        arch = {k: v for k, v in dataclasses.asdict(self.cfg).items() if k != "train"}
+        return {"action": arch, "shapes": dataclasses.asdict(self.shapes)}
+
+    @classmethod
+    def build_pretrained(cls, config: dict[str, Any], source: Path) -> TensorDictModuleBase:
+        """An untrained module of the saved variant (:func:`make_action_module`)."""
+        acfg = config_from_dict(ActionConfig, config["action"])
+        try:
+            shapes = ActionShapes(**config["shapes"])
+        except TypeError:
+            fields = [f.name for f in dataclasses.fields(ActionShapes)]
+            raise CheckpointError(
+                f"{source}: action shapes {config['shapes']} do not fit this flip_rl's ActionShapes ({fields})"
+            ) from None
+        return make_action_module(acfg, shapes)
+
+
+class FlowCVAE(PretrainedActionModule, TensorDictModuleBase):
     """Transformer CVAE over flows (variants ``cvae``, ``noaux``, ``abs``); see the module docstring.
 
     Args:
@@ -456,20 +487,6 @@ def make_action_module(
 
 
 def load_action_module(ckpt: str | Path, device: str | torch.device = "cpu") -> TensorDictModuleBase:
-    """The EMA action module of a checkpoint (a run dir, its ``ckpt/`` or one ``step_*`` dir), in eval mode."""
-    path = checkpoint_dir(ckpt, "action checkpoint")
-    meta = read_meta(path)
-    saved = meta.get("config", {})
-    if "action" not in saved or "shapes" not in saved:
-        raise CheckpointError(f"{path}: not an action-module checkpoint (config has {sorted(saved)})")
-    acfg = config_from_dict(ActionConfig, saved["action"])
-    try:
-        shapes = ActionShapes(**saved["shapes"])
-    except TypeError:
-        fields = [f.name for f in dataclasses.fields(ActionShapes)]
-        raise CheckpointError(
-            f"{path}: action shapes {saved['shapes']} do not fit this flip_rl's ActionShapes ({fields})"
-        ) from None
-    module = make_action_module(acfg, shapes)
-    load_checkpoint(path, {"ema": module}, map_location="cpu")
-    return module.to(device).eval()
+    """The action module of a checkpoint (a run dir, its ``ckpt/`` or one ``step_*`` dir: its EMA weights) or
+    of a pretrained directory, of the saved variant, in eval mode (:meth:`PretrainedActionModule.from_pretrained`)."""
+    return PretrainedActionModule.from_pretrained(ckpt, device)

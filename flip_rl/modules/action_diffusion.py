@@ -30,6 +30,7 @@ from flip_rl.modules.action import (
     ActionShapes,
     ActionTokenizer,
     FlowPrediction,
+    PretrainedActionModule,
     check_action_inputs,
     flow_unit_px,
     rebuild_flow,
@@ -60,7 +61,7 @@ def sample_to_flow(sample: torch.Tensor, grid: torch.Tensor, unit_px: float) -> 
     return FlowPrediction(rebuild_flow(grid, scale, direction), scale, direction)
 
 
-class FlowDiffusion(TensorDictModuleBase):
+class FlowDiffusion(PretrainedActionModule, TensorDictModuleBase):
     """Denoising action module over scale/direction sequences; see the module docstring.
 
     ``in_keys`` / ``out_keys`` as :class:`~flip_rl.modules.action.FlowCVAE`'s.

@@ -15,6 +15,7 @@ the original pretrained folder.
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -23,9 +24,9 @@ import torch
 from diffusers import AutoencoderKL
 from torch import nn
 
-from flip_rl.checkpoint import CheckpointError, checkpoint_dir, load_checkpoint, read_meta
 from flip_rl.config import AutoencoderConfig, config_from_dict
 from flip_rl.errors import InputError
+from flip_rl.modules.pretrained import Pretrained
 
 KINDS = ("kl", "pretrained", "pixel")
 
@@ -57,7 +58,7 @@ def to_uint8(frames: torch.Tensor) -> torch.Tensor:
     return ((frames.float().clamp(-1, 1) + 1) * 127.5).round().to(torch.uint8)
 
 
-class LatentAutoencoder(nn.Module):
+class LatentAutoencoder(Pretrained, nn.Module):
     """Encodes N×3×H×W frames (uint8 or [-1, 1] float) to N×C×h×w unit-variance latents and back.
 
     Args:
@@ -71,6 +72,7 @@ class LatentAutoencoder(nn.Module):
         super().__init__()
         if cfg.kind not in KINDS:
             raise InputError(f"autoencoder.kind={cfg.kind!r}; expected one of {KINDS}")
+        self.cfg = cfg
         self.kind = cfg.kind
         self.image_size = image_size
         self.vae: AutoencoderKL | None = None
@@ -161,6 +163,21 @@ class LatentAutoencoder(nn.Module):
             )
         return out.reshape(*lead, *out.shape[1:])
 
+    # -- save_pretrained / from_pretrained (flip_rl.modules.pretrained) ------------------------------
+    pretrained_kind = "an autoencoder"
+    pretrained_keys = ("autoencoder", "image_size", "architecture")
+
+    def pretrained_config(self) -> dict[str, Any]:
+        """The config section (less its training settings), H and the diffusers architecture dict."""
+        section = {k: v for k, v in dataclasses.asdict(self.cfg).items() if k != "train"}
+        return {"autoencoder": section, "image_size": self.image_size, "architecture": self.architecture}
+
+    @classmethod
+    def build_pretrained(cls, config: dict[str, Any], source: Path) -> LatentAutoencoder:
+        """An untrained autoencoder of the saved architecture (no ``pretrained_path`` read)."""
+        acfg = config_from_dict(AutoencoderConfig, config["autoencoder"])
+        return cls(acfg, int(config["image_size"]), architecture=config["architecture"] or None)
+
     @torch.no_grad()
     def fit_scale(self, batches: Iterable[torch.Tensor]) -> tuple[float, float]:
         """Set ``shift`` = mean and ``scale`` = 1 / std of the unscaled latents of the given frame batches."""
@@ -180,13 +197,6 @@ class LatentAutoencoder(nn.Module):
 
 
 def load_autoencoder(ckpt: str | Path, device: str | torch.device = "cpu") -> LatentAutoencoder:
-    """Rebuild the autoencoder from a checkpoint (a run dir, its ``ckpt`` dir, or a step dir); EMA weights."""
-    path = checkpoint_dir(ckpt, "autoencoder checkpoint")
-    meta = read_meta(path)
-    conf = meta.get("config", {})
-    if "architecture" not in conf or "autoencoder" not in conf:
-        raise CheckpointError(f"{path}: not an autoencoder checkpoint (config keys {sorted(conf)})")
-    acfg = config_from_dict(AutoencoderConfig, conf["autoencoder"])
-    ae = LatentAutoencoder(acfg, int(conf["image_size"]), architecture=conf["architecture"] or None)
-    load_checkpoint(path, {"ema": ae}, map_location="cpu")
-    return ae.to(device).eval()
+    """The autoencoder of a checkpoint (a run dir, its ``ckpt`` dir, or a step dir; EMA weights) or of a
+    pretrained directory, rebuilt from its saved architecture (:meth:`LatentAutoencoder.from_pretrained`)."""
+    return LatentAutoencoder.from_pretrained(ckpt, device)

@@ -30,6 +30,7 @@ read only the mean half of the output; DDPM draws fresh noise every step with th
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -42,7 +43,6 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 
-from flip_rl.checkpoint import CheckpointError, checkpoint_dir, load_checkpoint, read_meta
 from flip_rl.config import AutoencoderConfig, DynamicsConfig, config_from_dict
 from flip_rl.data.schema import (
     FLOW_POINTS,
@@ -69,6 +69,7 @@ from flip_rl.modules.blocks import (
     with_keys,
 )
 from flip_rl.modules.checks import check_finite, check_pixels
+from flip_rl.modules.pretrained import Pretrained
 
 IN_KEYS = (HISTORY_PIXELS, FLOW_POINTS, FLOW_VISIBLE, LANGUAGE_EMBEDDING)
 OUT_KEYS = (PRED_FUTURE_PIXELS, PRED_FUTURE_LATENTS)
@@ -451,7 +452,7 @@ class VideoGenerator(nn.Module):
         return self.autoencoder.decode_frames(latents), latents
 
 
-class FlowConditionedVideoDiT(TensorDictModule):
+class FlowConditionedVideoDiT(Pretrained, TensorDictModule):
     """FLIP's dynamics module as a TensorDictModule.
 
     in_keys:  ("history","pixels") B×h×V×3×H×W uint8, ("flow","points") B×V×L×K×2 (pixels),
@@ -523,6 +524,36 @@ class FlowConditionedVideoDiT(TensorDictModule):
             "horizon": g.horizon,
             "embedding_dim": g.embedding_dim,
         }
+
+    # -- save_pretrained / from_pretrained (flip_rl.modules.pretrained) ------------------------------
+    pretrained_kind = "a dynamics"
+    pretrained_keys = ("dynamics", "autoencoder", "autoencoder_architecture", "shapes")
+
+    def pretrained_config(self) -> dict[str, Any]:
+        """The dynamics and autoencoder sections (less their training settings), the autoencoder's diffusers
+        architecture and the data shapes, as a checkpoint's record."""
+        ae = self.autoencoder
+
+        def section(cfg: Any) -> dict[str, Any]:
+            return {k: v for k, v in dataclasses.asdict(cfg).items() if k != "train"}
+
+        return {
+            "dynamics": section(self.module.cfg),
+            "autoencoder": section(ae.cfg),
+            "autoencoder_architecture": ae.architecture,
+            "shapes": self.shape_config(),
+        }
+
+    @classmethod
+    def build_pretrained(cls, config: dict[str, Any], source: Path) -> FlowConditionedVideoDiT:
+        """An untrained module and autoencoder of the saved config (the autoencoder from its architecture)."""
+        dcfg = config_from_dict(DynamicsConfig, config["dynamics"])
+        acfg = config_from_dict(AutoencoderConfig, config["autoencoder"])
+        shapes = config["shapes"]
+        ae = LatentAutoencoder(
+            acfg, int(shapes["image_size"]), architecture=config["autoencoder_architecture"] or None
+        )
+        return build_dynamics_module(dcfg, ae, shapes)
 
     def encode_history(self, td: TensorDictBase) -> torch.Tensor:
         """History latents B×h×V×C×h'×w' of the history pixels (``in_keys[0]``); reuse them across candidates."""
@@ -604,17 +635,6 @@ def build_dynamics_module(
 
 
 def load_dynamics_module(ckpt_dir: str | Path, device: str | torch.device = "cpu") -> FlowConditionedVideoDiT:
-    """Rebuild the dynamics module (and its autoencoder) from a checkpoint's config; loads the EMA weights."""
-    path = checkpoint_dir(ckpt_dir, "dynamics checkpoint")
-    meta = read_meta(path)
-    conf = meta.get("config", {})
-    if not {"dynamics", "autoencoder", "shapes"} <= set(conf):
-        raise CheckpointError(f"{path}: not a dynamics checkpoint (config keys {sorted(conf)})")
-    dcfg = config_from_dict(DynamicsConfig, conf["dynamics"])
-    acfg = config_from_dict(AutoencoderConfig, conf["autoencoder"])
-    ae = LatentAutoencoder(
-        acfg, int(conf["shapes"]["image_size"]), architecture=conf["autoencoder_architecture"] or None
-    )
-    module = build_dynamics_module(dcfg, ae, conf["shapes"])
-    load_checkpoint(path, {"ema": module}, map_location="cpu")
-    return module.to(device).eval()
+    """The dynamics module (and its autoencoder) of a checkpoint (its EMA weights) or of a pretrained
+    directory, rebuilt from its saved config, in eval mode (:meth:`FlowConditionedVideoDiT.from_pretrained`)."""
+    return FlowConditionedVideoDiT.from_pretrained(ckpt_dir, device)

@@ -22,6 +22,10 @@ call and reused by every denoising step. Variants: ``dp`` reads no plan, ``f`` t
 The plan keys are configurable: training reads the ground-truth annotations (``("flow","points")``,
 ``("future","pixels")``); :meth:`PlanConditionedDiffusionPolicy.for_planner` returns the same network
 reading the planner's ``("plan","flow")`` / ``("plan","video")``.
+
+:meth:`PlanConditionedDiffusionPolicy.save_pretrained` / ``from_pretrained`` (and :func:`load_policy`) save and
+rebuild it: the network fields come from the saved config, the runtime fields (:data:`RUNTIME_FIELDS`) from the
+caller's config when given.
 """
 
 from __future__ import annotations
@@ -30,6 +34,7 @@ import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 from typing import Any
 
 import torch
@@ -39,7 +44,8 @@ from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
-from flip_rl.config import PolicyConfig
+from flip_rl.checkpoint import CheckpointError
+from flip_rl.config import PolicyConfig, config_from_dict
 from flip_rl.data.schema import (
     ACTION,
     ACTION_DIM,
@@ -62,6 +68,7 @@ from flip_rl.modules.blocks import (
 )
 from flip_rl.modules.checks import check_finite, check_pixels
 from flip_rl.modules.keypoint_encoder import ConvKeypointEncoder
+from flip_rl.modules.pretrained import Pretrained
 
 VARIANTS = ("dp", "f", "v", "fv")
 IMAGE_ENCODERS = ("keypoints", "patch")
@@ -431,7 +438,46 @@ def make_schedulers(cfg: PolicyConfig) -> tuple[DDPMScheduler, DDIMScheduler]:
     return ddpm, ddim
 
 
-class PlanConditionedDiffusionPolicy(TensorDictModuleBase):
+# PolicyConfig fields that do not change the network: free to differ between training and use.
+RUNTIME_FIELDS = (
+    "train",
+    "n_action_steps",
+    "inference_steps",
+    "gripper_levels",
+    "eval_batches",
+    "eval_steps_sweep",
+    "acting_threads",
+)
+
+# network fields added after checkpoints were first written, with the value those checkpoints were built
+# with: an older checkpoint rebuilds the network it holds, whatever today's defaults are
+LEGACY_NETWORK_FIELDS = {
+    "image_encoder": "patch",
+    "global_condition": False,
+    "normalize_proprio": False,
+    "image_pool": "avg",
+}
+
+
+def policy_config_from_record(
+    record: dict[str, Any],
+    source: str | Path,
+    cfg: PolicyConfig | None = None,
+    runtime: tuple[str, ...] = RUNTIME_FIELDS,
+) -> PolicyConfig:
+    """The :class:`PolicyConfig` of a saved ``record["policy"]`` (read from ``source``): the saved network
+    fields (:data:`LEGACY_NETWORK_FIELDS` where the record predates them), the ``runtime`` fields from ``cfg``
+    when given (else the saved ones, else the defaults)."""
+    fields = {**LEGACY_NETWORK_FIELDS, **record["policy"]}
+    if cfg is not None:
+        fields.update({k: getattr(cfg, k) for k in runtime})
+    try:
+        return config_from_dict(PolicyConfig, fields)
+    except (TypeError, InputError) as e:
+        raise CheckpointError(f"{source}: policy config does not fit this version of flip_rl ({e})") from e
+
+
+class PlanConditionedDiffusionPolicy(Pretrained, TensorDictModuleBase):
     """TensorDict policy: reads history pixels / proprio, language and the plan, writes an action chunk.
 
     in_keys: ``("history","pixels")`` B×h×V×3×H×W uint8, ``("history","proprio")`` B×h×P,
@@ -554,11 +600,61 @@ class PlanConditionedDiffusionPolicy(TensorDictModuleBase):
         """JSON-able description (config + dims) from which :func:`build_policy` rebuilds it."""
         return {"policy": dataclasses.asdict(self.cfg), "dims": dataclasses.asdict(self.dims)}
 
+    # -- save_pretrained / from_pretrained (flip_rl.modules.pretrained) ------------------------------
+    pretrained_kind = "a policy"
+    pretrained_keys = ("policy", "dims")
+
+    def pretrained_config(self) -> dict[str, Any]:
+        """The config (less its ``train`` section), dims and language encoder name, as a checkpoint's record."""
+        desc = self.describe()
+        desc["policy"].pop("train")
+        desc["language_encoder"] = getattr(self, "language_encoder_name", None)
+        return desc
+
+    @classmethod
+    def build_pretrained(
+        cls, config: dict[str, Any], source: Path, cfg: PolicyConfig | None = None
+    ) -> PlanConditionedDiffusionPolicy:
+        """An untrained policy of the saved network; ``cfg`` supplies the runtime fields but ``train``."""
+        pcfg = policy_config_from_record(
+            config, source, cfg, tuple(f for f in RUNTIME_FIELDS if f != "train")
+        )
+        try:
+            dims = PolicyDims(**config["dims"])
+        except TypeError as e:
+            raise CheckpointError(f"{source}: policy dims do not fit this version of flip_rl ({e})") from e
+        policy = cls(pcfg, dims)
+        policy.language_encoder_name = config.get("language_encoder")  # None: not recorded (use the config's)
+        return policy
+
+
+def policy_config_from_checkpoint(
+    ckpt_dir: str | Path, cfg: PolicyConfig | None = None, runtime: tuple[str, ...] = RUNTIME_FIELDS
+) -> PolicyConfig:
+    """The saved network settings (variant, widths, ...) of a policy checkpoint or pretrained directory, with
+    the ``runtime`` fields taken from ``cfg``.
+
+    Continuing training (fine-tuning) or acting with a checkpoint must rebuild the network it was trained
+    with, whatever ``policy.*`` network fields the current config holds.
+    """
+    source = PlanConditionedDiffusionPolicy.pretrained_source(ckpt_dir)
+    return policy_config_from_record(source.config, source.path, cfg, runtime)
+
+
+def load_policy(
+    ckpt_dir: str | Path, device: str | torch.device = "cpu", cfg: PolicyConfig | None = None
+) -> PlanConditionedDiffusionPolicy:
+    """The policy of a checkpoint (a run dir, its ``ckpt/`` or one ``step_*`` dir: its EMA weights) or of a
+    pretrained directory, in eval mode (:meth:`PlanConditionedDiffusionPolicy.from_pretrained`).
+
+    ``cfg`` supplies the runtime fields (DDIM ``inference_steps``, ...); the network fields always come
+    from the saved config. The action normaliser statistics are restored from the weights.
+    """
+    return PlanConditionedDiffusionPolicy.from_pretrained(ckpt_dir, device, cfg=cfg)
+
 
 def build_policy(description: dict[str, Any]) -> PlanConditionedDiffusionPolicy:
     """Rebuild an (untrained) policy from :meth:`PlanConditionedDiffusionPolicy.describe`'s output."""
-    from flip_rl.config import config_from_dict
-
     try:
         cfg = config_from_dict(PolicyConfig, description["policy"])
         dims = PolicyDims(**description["dims"])

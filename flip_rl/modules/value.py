@@ -25,8 +25,10 @@ module mapping ``N×3×H×W`` floats in [-1, 1] to ``N×frame_dim``) and set ``e
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Sequence
 from pathlib import Path
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -34,12 +36,12 @@ from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
 
-from flip_rl.checkpoint import CheckpointError, checkpoint_dir, load_checkpoint, read_meta
 from flip_rl.config import ValueConfig, config_from_dict
 from flip_rl.data.schema import LANGUAGE_EMBEDDING, STATE_VALUE
 from flip_rl.errors import InputError
 from flip_rl.modules.blocks import PatchEmbed, Transformer, sincos_embed_1d, sincos_embed_2d
 from flip_rl.modules.checks import check_finite, check_pixels
+from flip_rl.modules.pretrained import Pretrained
 
 
 def _is_traced(x: torch.Tensor) -> bool:
@@ -394,7 +396,7 @@ class LIVNetwork(nn.Module):
         return torch.cat(values).cpu()
 
 
-class LIVValue(TensorDictModule):
+class LIVValue(Pretrained, TensorDictModule):
     """TensorDictModule around :class:`LIVNetwork`: reads frames and language, writes ``"state_value"`` ``*B×1``.
 
     Batch-agnostic (any leading batch dims of the TensorDict) and vmap-safe, so it can be the value network
@@ -460,6 +462,26 @@ class LIVValue(TensorDictModule):
         """Values ``T`` of every state of one video (see :meth:`LIVNetwork.value_curve`)."""
         return self.module.value_curve(episode_frames, language_embedding, batch_size)
 
+    # -- save_pretrained / from_pretrained (flip_rl.modules.pretrained) ------------------------------
+    pretrained_kind = "a value-module"
+    pretrained_keys = ("value", "image_size", "embedding_dim")
+
+    def pretrained_config(self) -> dict[str, Any]:
+        """The ValueConfig less its training settings (and ``pretrained_path``: the weights hold it), H, E."""
+        net = self.module
+        value = dataclasses.asdict(net.cfg)
+        value.pop("train")
+        value["pretrained_path"] = None
+        return {"value": value, "image_size": net.image_size, "embedding_dim": net.embedding_dim}
+
+    @classmethod
+    def build_pretrained(cls, config: dict[str, Any], source: Path) -> LIVValue:
+        """An untrained :class:`LIVValue` of the saved config (no ``pretrained_path`` read: the weights hold it)."""
+        value = dict(config["value"])
+        value["pretrained_path"] = None
+        vcfg = config_from_dict(ValueConfig, value)
+        return cls(vcfg, int(config["image_size"]), int(config["embedding_dim"]))
+
 
 def build_value_module(vcfg: ValueConfig, image_size: int, embedding_dim: int) -> LIVValue:
     """A fresh :class:`LIVValue` for frames of ``image_size`` and language embeddings of ``embedding_dim``."""
@@ -467,19 +489,10 @@ def build_value_module(vcfg: ValueConfig, image_size: int, embedding_dim: int) -
 
 
 def load_value_module(ckpt_dir: str | Path, device: str | torch.device = "cpu") -> LIVValue:
-    """Rebuild the :class:`LIVValue` of a checkpoint from its saved config and load its EMA weights.
+    """The :class:`LIVValue` of a checkpoint (its EMA weights) or of a pretrained directory, rebuilt from its
+    saved config, in eval mode (:meth:`LIVValue.from_pretrained`).
 
-    ``ckpt_dir`` is a run directory (holding ``ckpt/``), a checkpoint directory (holding ``latest``) or one
-    ``step_*`` checkpoint.
+    ``ckpt_dir`` is a run directory (holding ``ckpt/``), a checkpoint directory (holding ``latest``), one
+    ``step_*`` checkpoint or a directory written by :meth:`LIVValue.save_pretrained`.
     """
-    path = checkpoint_dir(ckpt_dir, "value checkpoint")
-    meta = read_meta(path)
-    saved = meta.get("config", {})
-    if "value" not in saved or "image_size" not in saved:
-        raise CheckpointError(f"{path}: not a value-module checkpoint (config keys {sorted(saved)})")
-    value = dict(saved["value"])
-    value["pretrained_path"] = None  # the checkpoint holds the weights
-    vcfg = config_from_dict(ValueConfig, value)
-    module = build_value_module(vcfg, int(saved["image_size"]), int(saved["embedding_dim"]))
-    load_checkpoint(path, {"ema": module}, map_location="cpu")
-    return module.to(device).eval()
+    return LIVValue.from_pretrained(ckpt_dir, device)

@@ -21,26 +21,19 @@ import torch
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
-from flip_rl.checkpoint import CheckpointError, checkpoint_dir, load_checkpoint, read_meta
-from flip_rl.config import FlipConfig, PolicyConfig, config_from_dict
+from flip_rl.checkpoint import checkpoint_dir
+from flip_rl.config import FlipConfig
 from flip_rl.data.schema import ACTION, ACTION_MASK, PROPRIO
 from flip_rl.data.store import open_store
 from flip_rl.errors import InputError
 from flip_rl.io import write_text_atomic
-from flip_rl.modules.policy import PlanConditionedDiffusionPolicy, PolicyDims
+
+# load_policy, policy_config_from_checkpoint and the field lists live next to the policy class (re-exported)
+from flip_rl.modules.policy import LEGACY_NETWORK_FIELDS as LEGACY_NETWORK_FIELDS
+from flip_rl.modules.policy import RUNTIME_FIELDS, PlanConditionedDiffusionPolicy, PolicyDims, load_policy
+from flip_rl.modules.policy import policy_config_from_checkpoint as policy_config_from_checkpoint
 from flip_rl.objectives.policy import PolicyDiffusionLoss
 from flip_rl.trainers.trainer import Trainer
-
-# PolicyConfig fields that do not change the network: free to differ between training and use.
-RUNTIME_FIELDS = (
-    "train",
-    "n_action_steps",
-    "inference_steps",
-    "gripper_levels",
-    "eval_batches",
-    "eval_steps_sweep",
-    "acting_threads",
-)
 
 
 def row_stats(
@@ -65,16 +58,6 @@ def row_stats(
         low = lo if low is None else torch.minimum(low, lo)
         high = hi if high is None else torch.maximum(high, hi)
     return None if low is None else (low, high)
-
-
-# network fields added after checkpoints were first written, with the value those checkpoints were built
-# with: an older checkpoint rebuilds the network it holds, whatever today's defaults are
-LEGACY_NETWORK_FIELDS = {
-    "image_encoder": "patch",
-    "global_condition": False,
-    "normalize_proprio": False,
-    "image_pool": "avg",
-}
 
 
 def action_stats(store: Any, split: str = "train") -> tuple[torch.Tensor, torch.Tensor]:
@@ -225,48 +208,6 @@ def train(cfg: FlipConfig, store: Any, run_dir: str, progress: bool = True) -> d
 def checkpoint_path(ckpt_dir: str | Path) -> Path:
     """The checkpoint directory of a policy run dir (its ``ckpt/``), of a ``ckpt/`` or of one ``step_*`` dir."""
     return checkpoint_dir(ckpt_dir, "policy checkpoint")
-
-
-def policy_config_from_checkpoint(
-    ckpt_dir: str | Path, cfg: PolicyConfig | None = None, runtime: tuple[str, ...] = RUNTIME_FIELDS
-) -> PolicyConfig:
-    """The checkpoint's network settings (variant, widths, ...) with the ``runtime`` fields taken from ``cfg``.
-
-    Continuing training (fine-tuning) or acting with a checkpoint must rebuild the network it was trained
-    with, whatever ``policy.*`` network fields the current config holds.
-    """
-    path = checkpoint_path(ckpt_dir)
-    desc = read_meta(path).get("config", {})
-    if "policy" not in desc or "dims" not in desc:
-        raise CheckpointError(f"{path}: not a policy checkpoint (config has {sorted(desc)})")
-    fields = {**LEGACY_NETWORK_FIELDS, **desc["policy"]}
-    if cfg is not None:
-        fields.update({k: getattr(cfg, k) for k in runtime})
-    try:
-        return config_from_dict(PolicyConfig, fields)
-    except (TypeError, InputError) as e:
-        raise CheckpointError(f"{path}: policy config does not fit this version of flip_rl ({e})") from e
-
-
-def load_policy(
-    ckpt_dir: str | Path, device: str | torch.device = "cpu", cfg: PolicyConfig | None = None
-) -> PlanConditionedDiffusionPolicy:
-    """The EMA policy of a checkpoint (a run dir, its ``ckpt/`` or one ``step_*`` dir), in eval mode.
-
-    ``cfg`` supplies the runtime fields (DDIM ``inference_steps``, ...); the network fields always come
-    from the checkpoint. The action normaliser statistics are restored from the weights.
-    """
-    path = checkpoint_path(ckpt_dir)
-    desc = read_meta(path).get("config", {})
-    pcfg = policy_config_from_checkpoint(path, cfg, runtime=tuple(f for f in RUNTIME_FIELDS if f != "train"))
-    try:
-        dims = PolicyDims(**desc["dims"])
-    except TypeError as e:
-        raise CheckpointError(f"{path}: policy dims do not fit this version of flip_rl ({e})") from e
-    policy = PlanConditionedDiffusionPolicy(pcfg, dims)
-    load_checkpoint(path, {"ema": policy}, map_location="cpu")
-    policy.language_encoder_name = desc.get("language_encoder")  # None: not recorded (use the config's)
-    return policy.to(device).eval()
 
 
 def evaluate(cfg: FlipConfig, store: Any, ckpt: str | Path, out_dir: str | None = None) -> dict[str, Any]:
