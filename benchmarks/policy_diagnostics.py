@@ -5,7 +5,8 @@ optionally closed loop from training demos' init states against their recorded e
     python benchmarks/policy_diagnostics.py --policy RUN/policy --store RUN/store --follow 3   # + LIBERO
 
 Prints one line per split (normalised MSE of the executed part of each chunk, per action dimension, and
-gripper-command agreement) and, with ``--follow N``, one line per followed demo (the step where the end
+gripper-command agreement), per split and ``--frames`` index the between-demo agreement (correlation /
+RMSE / spread across demos of the mean executed action, per dimension) and, with ``--follow N``, one line per followed demo (the step where the end
 effector first left the demo's path by more than ``--tolerance`` m, the largest distance, success).
 See :mod:`flip_rl.collectors.policy_diagnostics`.
 """
@@ -18,7 +19,7 @@ import sys
 
 import torch
 
-from flip_rl.collectors.policy_diagnostics import follow_demo, open_loop_errors
+from flip_rl.collectors.policy_diagnostics import between_demo_agreement, follow_demo, open_loop_errors
 from flip_rl.config import load_config
 from flip_rl.data.store import ClipStore
 from flip_rl.trainers.policy import load_policy
@@ -31,6 +32,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--train-episodes", type=int, default=5, help="training demos scored open loop")
     p.add_argument("--follow", type=int, default=0, help="training demos followed in closed loop (LIBERO)")
     p.add_argument("--tolerance", type=float, default=0.02, help="departure distance of the end effector (m)")
+    p.add_argument(
+        "--frames", type=int, nargs="+", default=[0, 20, 40], help="frame indices compared across demos"
+    )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--json", default=None, help="also write the figures here")
     args = p.parse_args(argv)
@@ -58,6 +62,17 @@ def main(argv: list[str] | None = None) -> int:
             f"open loop {split:5s} ({len(ids)} demos, {r['frames']} frames): mse {r['mse']:.4f} | {dims} | "
             f"gripper agreement {r['gripper_agreement']:.3f}"
         )
+    for split, ids in (("train", store.episode_ids("train")), ("val", store.episode_ids("val"))):
+        if len(ids) < 3:
+            continue
+        r = between_demo_agreement(policy, store, ids, frames=args.frames)
+        out.setdefault("between_demos", {})[split] = r
+        for f, row in r["frames"].items():
+            cells = " ".join(
+                f"{n} {c:+.2f}/{e:.3f}/{s:.3f}"
+                for n, c, e, s in zip(names[:6], row["correlation"], row["rmse"], row["spread"], strict=False)
+            )
+            print(f"between demos {split:5s} frame {f:3d} ({row['demos']} demos): corr/rmse/spread {cells}")
     if args.follow:
         from flip_rl.collectors.closed_loop import make_agent_env
 

@@ -3,13 +3,19 @@ demo's initial state step by step against the demo's recorded states.
 
     samples = demo_model_samples(store, episode_id)            # one model sample per frame of the demo
     errors = open_loop_errors(policy, store, [episode_id])      # chunk vs the demo's own actions, per frame
+    agree = between_demo_agreement(policy, store, ids)          # does it act on what differs between demos?
     track = follow_demo(policy, store, episode_id, env)         # act from the demo's init state; where it leaves
 
 ``open_loop_errors`` feeds the policy the demo's own observations at every frame t and compares the first
 ``n_action_steps`` actions of its chunk with the demo's actions t .. t+n-1 (the ones the agent would execute):
 mean squared error in normalised units per action dimension, and the agreement of the gripper's command
-(-1 open, 0 hold, +1 close, the expert's three levels) after rounding. Over held-out demos this is the
-offline figure that tracks closed-loop success; over training demos it says whether the policy fits at all.
+(-1 open, 0 hold, +1 close, the expert's three levels) after rounding. Over training demos it says whether
+the policy fits at all; at the levels measured on LIBERO task 5 it did not predict closed-loop success.
+
+``between_demo_agreement`` asks whether the policy acts on what differs between demos: at a few frame
+indices, its actions across demos against theirs (spread, RMSE, correlation per dimension). The scene
+differences that set a demo's first actions (where the object lies) are a few pixels; a policy that has
+not learnt to see them predicts the average action there, which the whole-demo error hardly shows.
 
 ``follow_demo`` runs the :class:`~flip_rl.collectors.agent.ActingAgent` from the LIBERO init state the demo
 started from and records, per step, the distance of the end effector (proprio ``ee_pos``, m) from the demo's
@@ -146,6 +152,67 @@ def open_loop_errors(
         "frames": frames,
         "per_episode": per_episode,
     }
+
+
+@torch.no_grad()
+def between_demo_agreement(
+    policy: Any,
+    store: Any,
+    episode_ids: Sequence[int],
+    frames: Sequence[int] = (0, 20, 40),
+    *,
+    n_action_steps: int | None = None,
+    seed: int = 0,
+) -> dict[str, Any]:
+    """Does the policy respond to what differs between demos, or act the average demo?
+
+    At each frame index f of every demo (fed the demo's own observations), the mean of the first
+    ``n_action_steps`` actions of the policy's chunk against the demo's, across demos. Per frame and action
+    dimension (raw action units): ``spread`` (the demos' standard deviation), ``rmse`` (the policy's) and
+    ``correlation`` (Pearson; NaN where the demos or the policy's actions do not vary). A policy blind to the scene's differences
+    (where the object is) has correlation near 0 and RMSE near the spread even on its training demos.
+    """
+    n = int(policy.cfg.n_action_steps if n_action_steps is None else n_action_steps)
+    if not 1 <= n <= policy.dims.action_horizon:
+        raise InputError(f"n_action_steps={n}; expected 1..{policy.dims.action_horizon}")
+    if len(episode_ids) < 3:
+        raise InputError(f"between_demo_agreement: {len(episode_ids)} episodes given; expected at least 3")
+    policy.eval()
+    device = next(policy.parameters()).device
+    g = torch.Generator().manual_seed(seed)
+    pred: dict[int, list[torch.Tensor]] = {int(f): [] for f in frames}
+    true: dict[int, list[torch.Tensor]] = {int(f): [] for f in frames}
+    for eid in episode_ids:
+        samples = demo_model_samples(store, eid)
+        if ACTION not in samples.keys():
+            raise InputError(f"episode {eid} has no actions to compare with")
+        at = [f for f in pred if f < samples.shape[0]]
+        if not at:
+            continue
+        batch = samples[torch.tensor(at)].to(device)
+        chunk = policy.sample(batch, generator=g).cpu()[:, :n]
+        mask = batch.get(ACTION_MASK)[:, :n].float().cpu()[..., None]
+        demo = batch.get(ACTION)[:, :n].float().cpu()
+        for i, f in enumerate(at):
+            w = mask[i].sum().clamp_min(1)
+            pred[f].append((chunk[i] * mask[i]).sum(0) / w)
+            true[f].append((demo[i] * mask[i]).sum(0) / w)
+    out: dict[str, Any] = {"episodes": len(episode_ids), "frames": {}}
+    for f in pred:
+        if len(pred[f]) < 3:
+            continue
+        p, t = torch.stack(pred[f]).double(), torch.stack(true[f]).double()
+        pc, tc = p - p.mean(0), t - t.mean(0)
+        denom = (pc.square().sum(0) * tc.square().sum(0)).sqrt()
+        varies = (p.std(0, unbiased=False) > 1e-6) & (t.std(0, unbiased=False) > 1e-6)  # both sides move
+        corr = torch.where(varies, (pc * tc).sum(0) / denom.clamp_min(1e-30), torch.nan)
+        out["frames"][f] = {
+            "demos": p.shape[0],
+            "spread": t.std(0, unbiased=False).tolist(),
+            "rmse": (p - t).square().mean(0).sqrt().tolist(),
+            "correlation": corr.tolist(),
+        }
+    return out
 
 
 def demo_init_state_id(store: Any, episode_id: int) -> int:

@@ -146,3 +146,47 @@ def test_acting_input_and_executed_actions_match_training(store):
         env.step(agent(env.observation())[ACTION])
     assert seen == list(range(0, rows.shape[0], 4))
     assert torch.equal(torch.stack(env.actions), rows[ACTION])
+
+
+def test_between_demo_agreement_tells_a_seeing_policy_from_an_averaging_one(tmp_path):
+    """Demos whose actions differ: a policy returning each demo's own actions correlates 1 with RMSE 0; one
+    returning the demos' average chunk has RMSE equal to the demos' spread and no correlation."""
+    from flip_rl.collectors.policy_diagnostics import between_demo_agreement
+
+    store = write_synthetic_store(tmp_path / "store", tasks=1, episodes_per_task=5, length=8, history=2)
+    policy = _policy(store)
+    ids = store.episode_ids()
+    chunks = {int(e): demo_model_samples(store, e) for e in ids}
+    by_pixels = {
+        int(h.sum()): a
+        for s in chunks.values()
+        for h, a in zip(s[HISTORY_PIXELS].flatten(1).long(), s[ACTION], strict=True)
+    }
+    average = torch.stack([chunks[int(e)][ACTION][0] for e in ids]).mean(0)
+
+    class Seeing(PlanConditionedDiffusionPolicy):
+        def sample(self, td, steps=None, generator=None):
+            return torch.stack([by_pixels[int(h.sum())] for h in td[HISTORY_PIXELS].flatten(1).long()])
+
+    class Averaging(PlanConditionedDiffusionPolicy):
+        def sample(self, td, steps=None, generator=None):
+            return average.expand(td.shape[0], -1, -1).clone()
+
+    args = (policy.cfg, policy.dims)
+    kw = {"network": policy.network, "normalizer": policy.normalizer}
+    seeing = between_demo_agreement(Seeing(*args, **kw), store, ids, frames=(0, 3))
+    assert sorted(seeing["frames"]) == [0, 3]
+    for row in seeing["frames"].values():
+        assert row["demos"] == len(ids)
+        assert max(row["rmse"]) == pytest.approx(0.0, abs=1e-6)
+        varying = [c for c, s in zip(row["correlation"], row["spread"], strict=True) if s > 1e-6]
+        assert varying and all(c == pytest.approx(1.0, abs=1e-6) for c in varying)
+    # the whole chunk is the demos' average, so over all its steps the mean is the average of the means
+    row = between_demo_agreement(Averaging(*args, **kw), store, ids, frames=(0,), n_action_steps=16)[
+        "frames"
+    ][0]
+    assert max(row["spread"]) > 1e-3
+    assert row["rmse"] == pytest.approx(row["spread"], abs=1e-5)
+    assert all(c != c for c in row["correlation"]), row  # a constant prediction has no correlation (NaN)
+    with pytest.raises(InputError, match="at least 3"):
+        between_demo_agreement(policy, store, ids[:2])
