@@ -93,10 +93,7 @@ FIRST_IN_BASKET = (-0.03, -0.018)
 BASKET_SPREAD = (0.032, 0.018)
 # grasped near the top, cans hang low: released with the palm above the basket rim they drop little
 CAN_GRASP = partial(box_grasp, depth=0.025)
-# the upright book (13.4 cm tall) is taken 3 cm below its top: aimed at its centre, the hand stopped on the
-# book's top and pressed on it until it stalled, which tips the book over unless the hand is centred on it
-# within about a centimetre
-BOOK_GRASP = partial(box_grasp, avoid=False, depth=0.03)
+BOOK_GRASP = partial(box_grasp, avoid=False)
 # the moka pot (8.2 cm) is wider than the open gripper: grasped near its narrower top (a weak attempt)
 MOKA_GRASP = body_axis_grasp
 COOK = "flat_stove_1_cook_region"
