@@ -18,13 +18,13 @@ def test_loss_terms_gradients_and_training_lowers_the_reconstruction_error():
     out = loss(td)
     assert {"loss_recon", "loss_kl", "psnr"} <= set(out.keys())
     opt = torch.optim.Adam(ae.parameters(), lr=3e-3)
-    first = float(out["loss_recon"])
+    first = out["loss_recon"].item()
     for _ in range(30):
         out = loss(td)
         opt.zero_grad()
         (out["loss_recon"] + out["loss_kl"]).backward()
         opt.step()
-    assert float(out["loss_recon"]) < 0.5 * first
+    assert out["loss_recon"].item() < 0.5 * first
 
 
 def test_pixel_autoencoder_and_bad_frames_are_rejected():
