@@ -210,3 +210,43 @@ def test_second_object_goes_away_from_the_first_as_it_lies():
     assert p.min_eef_z > p.bottom_z  # released with the palm above the basket's rim
     alone = into_region(scene, "region", np.array([-0.03, 0.0]))  # no spread: exactly as requested
     np.testing.assert_allclose(alone.origin_xy, [-0.03, 0.0])
+
+
+class _BlockedHandScene:
+    """A hand that descends 1 cm per step until it rests at 0.99 m, while it slides 1 mm per step sideways."""
+
+    def __init__(self):
+        self.pos = np.array([0.0, 0.0, 1.05])
+
+    def eef_pos(self):
+        return self.pos.copy()
+
+    def eef_rot(self):
+        from flip_rl.envs.experts.controller import gripper_down_rotation
+
+        return gripper_down_rotation(0.0)
+
+    def eef_yaw(self):
+        return 0.0
+
+    def step(self):
+        self.pos = self.pos + np.array([0.001, 0.0, 0.0])
+        self.pos[2] = max(self.pos[2] - 0.01, 0.99)
+
+
+@pytest.mark.parametrize(("axes", "stops_within"), [((2,), 12), ((0, 1, 2), None)])
+def test_a_height_stall_ends_a_blocked_descent_that_still_slides(axes, stops_within):
+    """Counting height only, the move ends a few steps after the hand rests; counting all axes, a hand that
+    keeps sliding sideways by 1 mm per step never stalls and runs to ``max_steps``."""
+    from flip_rl.envs.experts.motion import Motion
+
+    scene = _BlockedHandScene()
+    motion = Motion(scene)
+    steps = 0
+    for _ in motion.move(np.array([0.0, 0.0, 0.90]), max_steps=40, stall=2, stall_axes=axes):
+        scene.step()
+        steps += 1
+    if stops_within is None:
+        assert steps == 40
+    else:
+        assert 6 <= steps <= stops_within  # 6 steps to reach 0.99 m, then two still steps
