@@ -23,17 +23,11 @@ PRE_OPEN_MARGIN = 0.02  # fingers open to the object's width plus this before th
 
 @dataclass
 class Grasp:
-    """End-effector grasp pose: ``pos`` (3,) m and gripper ``yaw`` (rad); ``width`` object width (m).
-
-    ``descent_stall``: the descent to ``pos`` ends once the hand has moved < 1.5 mm in this many steps (it
-    stopped on the object or the table before reaching ``pos``); ``stall_on_height``: counting height only.
-    """
+    """End-effector grasp pose: ``pos`` (3,) m and gripper ``yaw`` (rad); ``width`` object width (m)."""
 
     pos: np.ndarray
     yaw: float
     width: float
-    descent_stall: int = 6
-    stall_on_height: bool = False
 
 
 def closing_yaw(axis_yaw: float) -> float:

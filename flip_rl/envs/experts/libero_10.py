@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Callable
 from functools import partial
 
@@ -11,7 +10,7 @@ import numpy as np
 from flip_rl.envs.experts.controller import nearest_symmetric_yaw, rot_z
 from flip_rl.envs.experts.door import close_door
 from flip_rl.envs.experts.drawer import close_drawer
-from flip_rl.envs.experts.grasps import Grasp, body_axis_grasp, bowl_rim_grasp, box_grasp, mug_rim_grasp
+from flip_rl.envs.experts.grasps import body_axis_grasp, bowl_rim_grasp, box_grasp, mug_rim_grasp
 from flip_rl.envs.experts.knob import turn_knob
 from flip_rl.envs.experts.motion import Actions, Motion
 from flip_rl.envs.experts.pick_place import pick_and_place
@@ -94,15 +93,7 @@ FIRST_IN_BASKET = (-0.03, -0.018)
 BASKET_SPREAD = (0.032, 0.018)
 # grasped near the top, cans hang low: released with the palm above the basket rim they drop little
 CAN_GRASP = partial(box_grasp, depth=0.025)
-
-
-def book_grasp(scene, name: str) -> Grasp:
-    """The upright book at its box centre; the hand stops on the book's top and closes once its height has
-    not changed for two steps."""
-    return dataclasses.replace(box_grasp(scene, name, avoid=False), descent_stall=2, stall_on_height=True)
-
-
-BOOK_GRASP = book_grasp
+BOOK_GRASP = partial(box_grasp, avoid=False)
 # the moka pot (8.2 cm) is wider than the open gripper: grasped near its narrower top (a weak attempt)
 MOKA_GRASP = body_axis_grasp
 COOK = "flat_stove_1_cook_region"

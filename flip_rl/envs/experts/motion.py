@@ -67,12 +67,11 @@ class Motion:
         speed: float | None = None,
         grip: float | None = None,
         stall: int = 0,
-        stall_axes: tuple[int, ...] = (0, 1, 2),
     ) -> Actions:
         """Go to ``target`` (array (3,) or a function returning one, m) until within ``tol`` (and yaw).
 
-        ``stall > 0`` also stops once the end-effector has moved less than 1.5 mm in ``stall`` steps along
-        ``stall_axes`` (blocked by contact, or the P-I controller's last millimetres; ``(2,)``: height only).
+        ``stall > 0`` also stops once the end-effector has moved less than 1.5 mm in ``stall`` steps
+        (blocked by contact, or the P-I controller's last millimetres).
         """
         if yaw is not None:
             self.yaw = yaw
@@ -85,8 +84,7 @@ class Motion:
             s = self.scene
             eef = s.eef_pos()
             history.append(eef)
-            moved = (eef - history[-stall - 1])[list(stall_axes)] if stall and len(history) > stall else None
-            if moved is not None and np.linalg.norm(moved) < 0.0015:
+            if stall and len(history) > stall and np.linalg.norm(eef - history[-stall - 1]) < 0.0015:
                 self.note("stalled", f"err={np.linalg.norm(goal - eef):.4f}")
                 return
             pos_err = float(np.linalg.norm(goal - eef))

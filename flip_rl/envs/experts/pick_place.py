@@ -46,15 +46,7 @@ def pick(
         yield from motion.move(above, tol=0.015, rot_tol=0.1, max_steps=60)
         yield from motion.preshape(grasp.width + PRE_OPEN_MARGIN)
         yield from motion.move(above, tol=0.005, rot_tol=0.05, max_steps=30, speed=0.5, stall=4)
-        yield from motion.move(
-            grasp.pos,
-            tol=0.006,
-            rot_tol=0.08,
-            max_steps=80,
-            speed=0.6,
-            stall=grasp.descent_stall,
-            stall_axes=(2,) if grasp.stall_on_height else (0, 1, 2),
-        )
+        yield from motion.move(grasp.pos, tol=0.006, rot_tol=0.08, max_steps=80, speed=0.6, stall=6)
         z_before = scene.pos(name)[2]
         yield from motion.close_gripper()
         yield from motion.lift_to(grasp.pos[2] + lift, max_steps=60)
