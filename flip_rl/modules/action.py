@@ -71,7 +71,7 @@ from flip_rl.modules.blocks import (
     with_keys,
 )
 from flip_rl.modules.checks import check_finite, check_last_dim, check_pixels
-from flip_rl.modules.pretrained import Pretrained
+from flip_rl.modules.pretrained import Pretrained, network_section
 
 PRED_POINTS = PRED_FLOW_POINTS
 PRED_SCALE = PRED_FLOW_SCALE
@@ -284,7 +284,7 @@ class PretrainedActionModule(Pretrained):
 
     def pretrained_config(self) -> dict[str, Any]:
         """The ActionConfig less its training settings and the data shapes, as a checkpoint's record."""
-        arch = {k: v for k, v in dataclasses.asdict(self.cfg).items() if k != "train"}
+        arch = network_section(self.cfg)
         return {"action": arch, "shapes": dataclasses.asdict(self.shapes)}
 
     @classmethod

@@ -15,7 +15,6 @@ the original pretrained folder.
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -26,7 +25,7 @@ from torch import nn
 
 from flip_rl.config import AutoencoderConfig, config_from_dict
 from flip_rl.errors import InputError
-from flip_rl.modules.pretrained import Pretrained
+from flip_rl.modules.pretrained import Pretrained, network_section
 
 KINDS = ("kl", "pretrained", "pixel")
 
@@ -169,7 +168,7 @@ class LatentAutoencoder(Pretrained, nn.Module):
 
     def pretrained_config(self) -> dict[str, Any]:
         """The config section (less its training settings), H and the diffusers architecture dict."""
-        section = {k: v for k, v in dataclasses.asdict(self.cfg).items() if k != "train"}
+        section = network_section(self.cfg)
         return {"autoencoder": section, "image_size": self.image_size, "architecture": self.architecture}
 
     @classmethod

@@ -30,7 +30,6 @@ read only the mean half of the output; DDPM draws fresh noise every step with th
 
 from __future__ import annotations
 
-import dataclasses
 from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
@@ -69,7 +68,7 @@ from flip_rl.modules.blocks import (
     with_keys,
 )
 from flip_rl.modules.checks import check_finite, check_pixels
-from flip_rl.modules.pretrained import Pretrained
+from flip_rl.modules.pretrained import Pretrained, network_section
 
 IN_KEYS = (HISTORY_PIXELS, FLOW_POINTS, FLOW_VISIBLE, LANGUAGE_EMBEDDING)
 OUT_KEYS = (PRED_FUTURE_PIXELS, PRED_FUTURE_LATENTS)
@@ -533,13 +532,9 @@ class FlowConditionedVideoDiT(Pretrained, TensorDictModule):
         """The dynamics and autoencoder sections (less their training settings), the autoencoder's diffusers
         architecture and the data shapes, as a checkpoint's record."""
         ae = self.autoencoder
-
-        def section(cfg: Any) -> dict[str, Any]:
-            return {k: v for k, v in dataclasses.asdict(cfg).items() if k != "train"}
-
         return {
-            "dynamics": section(self.module.cfg),
-            "autoencoder": section(ae.cfg),
+            "dynamics": network_section(self.module.cfg),
+            "autoencoder": network_section(ae.cfg),
             "autoencoder_architecture": ae.architecture,
             "shapes": self.shape_config(),
         }

@@ -19,6 +19,7 @@ checkpoint (a module's run dir, its ``ckpt/`` or one ``step_*`` dir), whose EMA 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -59,6 +60,12 @@ class PretrainedSource:
     @property
     def config_file(self) -> Path:
         return self.path / ("meta.json" if self.checkpoint else CONFIG)
+
+
+def network_section(cfg: Any) -> dict[str, Any]:
+    """A module's config dataclass as a dict without its ``train`` settings: what rebuilds the network, so a
+    checkpoint or pretrained record of it does not block resuming with other training settings."""
+    return {k: v for k, v in dataclasses.asdict(cfg).items() if k != "train"}
 
 
 def is_pretrained_dir(path: str | Path) -> bool:

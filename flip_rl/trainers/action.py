@@ -28,6 +28,7 @@ from flip_rl.errors import InputError
 from flip_rl.io import write_text_atomic
 from flip_rl.metrics.flow import best_of_n_metrics, flow_metrics
 from flip_rl.modules.action import ActionShapes, load_action_module, make_action_module
+from flip_rl.modules.pretrained import network_section
 from flip_rl.objectives.action import make_action_loss
 from flip_rl.trainers.trainer import Trainer, module_device, section_device
 from flip_rl.viz.flows import flow_comparison
@@ -51,7 +52,7 @@ def shapes_from_store(store: Any) -> ActionShapes:
 
 def _arch_config(acfg: ActionConfig, shapes: ActionShapes) -> dict[str, Any]:
     """What a checkpoint needs to rebuild the module (training settings excluded, so resuming may extend)."""
-    arch = {k: v for k, v in dataclasses.asdict(acfg).items() if k != "train"}
+    arch = network_section(acfg)
     return {"action": arch, "shapes": dataclasses.asdict(shapes)}
 
 

@@ -28,6 +28,7 @@ from flip_rl.errors import InputError
 from flip_rl.io import atomic_path, write_text_atomic
 from flip_rl.metrics.video import psnr, ssim
 from flip_rl.modules.autoencoder import LatentAutoencoder, load_autoencoder, to_uint8
+from flip_rl.modules.pretrained import network_section
 from flip_rl.objectives.autoencoder import FRAMES, AutoencoderLoss
 from flip_rl.trainers.distributed import rank_seed
 from flip_rl.trainers.trainer import Trainer, module_device, section_device
@@ -86,7 +87,7 @@ def reconstruct(model: LatentAutoencoder, frames: torch.Tensor, chunk: int = 64)
 
 
 def checkpoint_config(ae: LatentAutoencoder, cfg: AutoencoderConfig) -> dict[str, Any]:
-    section = {k: v for k, v in dataclasses.asdict(cfg).items() if k != "train"}
+    section = network_section(cfg)
     return {"autoencoder": section, "image_size": ae.image_size, "architecture": ae.architecture}
 
 

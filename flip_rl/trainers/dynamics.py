@@ -52,6 +52,7 @@ from flip_rl.modules.dynamics import (
     build_dynamics_module,
     load_dynamics_module,
 )
+from flip_rl.modules.pretrained import network_section
 from flip_rl.objectives.dynamics import DynamicsLoss
 from flip_rl.trainers import autoencoder as ae_trainer
 from flip_rl.trainers.distributed import rank_seed
@@ -150,17 +151,13 @@ def data_shapes(cfg: FlipConfig, store: Any) -> dict[str, int]:
     }
 
 
-def _section(cfg: Any) -> dict[str, Any]:
-    return {k: v for k, v in dataclasses.asdict(cfg).items() if k != "train"}
-
-
 def checkpoint_config(
     module: FlowConditionedVideoDiT, cfg: DynamicsConfig, acfg: AutoencoderConfig
 ) -> dict[str, Any]:
     ae = module.autoencoder
     return {
-        "dynamics": _section(cfg),
-        "autoencoder": _section(acfg),
+        "dynamics": network_section(cfg),
+        "autoencoder": network_section(acfg),
         "autoencoder_architecture": ae.architecture,
         "shapes": module.shape_config(),
     }
