@@ -59,6 +59,9 @@ class EnvConfig:
     settle_steps: int = 20
     max_episode_steps: int = 600
     antialias: bool = False  # offscreen 4× MSAA: off is ~1.5× faster and needed for exact depth
+    # privileged low-dim state: proprio gains LIBERO's object-state vector (each object's pose, and its pose
+    # relative to the hand; 14 values per object). A diagnostic baseline: collect, train and act with it on
+    object_state: bool = False
 
 
 @dataclass

@@ -230,6 +230,7 @@ def make_agent_env(
         settle_steps=cfg.env.settle_steps,
         max_episode_steps=cfg.eval.max_episode_steps or cfg.env.max_episode_steps,
         antialias=cfg.env.antialias,
+        object_state=cfg.env.object_state,
         init_state_mode="cycle",
         group_repeats=1,
         group_id_mode="init_state",  # stamps each step with its init state index ("group_id")
@@ -516,6 +517,7 @@ def eval_setting(cfg: FlipConfig, agent: ActingAgent, suite: str, tasks: Sequenc
         "views": list(cfg.env.views),
         "settle_steps": int(cfg.env.settle_steps),
         "antialias": bool(cfg.env.antialias),
+        "object_state": bool(cfg.env.object_state),
         "seed": int(cfg.seed),
         "planner": None,
     }

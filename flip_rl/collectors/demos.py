@@ -90,6 +90,7 @@ class ExpertEnvFactory:
     expert_factory: ExpertFactory | None = None
     expert_noise: float | list[float] = 0.0
     expert_noise_correlation: float = 0.9
+    object_state: bool = False  # proprio followed by LIBERO's object-state vector (env.object_state)
 
     def __call__(self) -> Any:
         from flip_rl.envs.libero import make_libero_env
@@ -109,6 +110,7 @@ class ExpertEnvFactory:
             expert_idle_steps=self.idle_steps,
             expert_noise=self.expert_noise,
             expert_noise_correlation=self.expert_noise_correlation,
+            object_state=self.object_state,
         )
         env.set_init_state_sequence(self.init_state_ids)
         return env
@@ -254,6 +256,7 @@ def collect_task(
             expert_factory=expert_factory,
             expert_noise=list(collect_cfg.action_noise),
             expert_noise_correlation=collect_cfg.action_noise_correlation,
+            object_state=env_cfg.object_state,
         )
         for k in range(min(max(1, workers), len(candidates)))
     ]

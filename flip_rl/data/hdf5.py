@@ -54,6 +54,7 @@ from flip_rl.io import atomic_path
 # camera view name (robosuite) <-> obs dataset name (LIBERO files)
 _VIEW_TO_KEY = {"agentview": "agentview_rgb", "robot0_eye_in_hand": "eye_in_hand_rgb"}
 _KEY_TO_VIEW = {v: k for k, v in _VIEW_TO_KEY.items()}
+OBJECT_STATE_KEY = "object"  # obs/ dataset of the object-state columns of proprio (env.object_state)
 _LOWDIM = {"gripper_states": 2, "joint_states": 7, "ee_states": 6, "ee_pos": 3, "ee_ori": 3}
 _REQUIRED_ATTRS = ("problem_info", "env_args", "bddl_file_name")
 _DEMO_RE = re.compile(r"^demo_(\d+)$")
@@ -173,7 +174,8 @@ def episode_from_rows(
     frames = np.ascontiguousarray(pixels.transpose(0, 1, 3, 4, 2))  # T×V×H×W×3, upright
     if image_convention == "opengl":
         frames = np.ascontiguousarray(frames[:, :, ::-1])
-    lowdim = lowdim_from_proprio(rows.get(PROPRIO).numpy())
+    proprio = rows.get(PROPRIO).numpy()
+    lowdim = lowdim_from_proprio(proprio[:, :PROPRIO_DIM])
     if success is None:
         success = bool(rows.get(SUCCESS).any()) if SUCCESS in rows.keys() else False
     rewards = np.zeros(t, dtype=np.uint8)
@@ -183,6 +185,8 @@ def episode_from_rows(
     states = rows.get(SIM_STATE).numpy().astype(np.float64)
     obs = {obs_key(v): frames[:, i] for i, v in enumerate(views)}
     obs.update({k: lowdim[k] for k in _LOWDIM})
+    if proprio.shape[1] > PROPRIO_DIM:  # env.object_state: the privileged object state, robomimic's name
+        obs[OBJECT_STATE_KEY] = proprio[:, PROPRIO_DIM:].astype(np.float64)
     episode = {
         "actions": rows.get(ACTION).numpy().astype(np.float64),
         "states": states,
@@ -513,7 +517,11 @@ def load_episodes(
                     frames = frames[:, :, ::-1]
             pixels = torch.from_numpy(np.ascontiguousarray(frames.transpose(0, 1, 4, 2, 3)))
             lowdim = {k: _read(path, grp["obs"][k], demo, f"obs/{k}") for k in _LOWDIM}
-            proprio = torch.from_numpy(proprio_from_lowdim(lowdim))
+            proprio = proprio_from_lowdim(lowdim)
+            if OBJECT_STATE_KEY in grp["obs"]:
+                extra = _read(path, grp["obs"][OBJECT_STATE_KEY], demo, f"obs/{OBJECT_STATE_KEY}")
+                proprio = np.concatenate([proprio, np.asarray(extra, dtype=np.float32).reshape(t, -1)], 1)
+            proprio = torch.from_numpy(proprio)
             rewards = _read(path, grp["rewards"], demo, "rewards").reshape(t)
             dones = _read(path, grp["dones"], demo, "dones").reshape(t).astype(bool)
             dones[-1] = True
@@ -547,7 +555,7 @@ def load_episodes(
                 "views": list(want_views),
                 "success": bool(success.any()),
                 "rerendered": renderer is not None,
-                "proprio_dim": PROPRIO_DIM,
+                "proprio_dim": int(proprio.shape[-1]),
             }
             yield meta, rows
 

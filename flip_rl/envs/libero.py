@@ -3,7 +3,9 @@
     env = make_libero_env("libero_10", 0, image_size=64, views=("agentview", "robot0_eye_in_hand"))
     td = env.reset()                       # settled at LIBERO's fixed init state (cycled, or init_state_id)
     td["obs", "pixels"]                    # V×3×H×W uint8, upright (rows flipped from MuJoCo's buffer)
-    td["obs", "proprio"]                   # 15 float32 (see flip_rl.envs.observations)
+    td["obs", "proprio"]                   # 15 float32 (see flip_rl.envs.observations); with
+                                           # object_state=True followed by LIBERO's object-state vector
+                                           # (per object: pos, quat, pos and quat relative to the hand)
     td["obs", "sim_state"]                 # S float64, env.raw_env.sim.get_state().flatten()
     td["obs", "fixture_pose"]              # K×7 float64, the jointless bodies' poses (not in sim_state)
     td["language_instruction"], td["success"], td["init_state_id"]
@@ -37,7 +39,7 @@ from torchrl.envs.libs.libero import LiberoWrapper
 
 from flip_rl.envs.fixtures import POSE_DIM, fixture_body_ids, fixture_poses
 from flip_rl.envs.libero_tasks import LiberoTask, get_task, init_states
-from flip_rl.envs.observations import PROPRIO_DIM, proprio_from_raw_obs
+from flip_rl.envs.observations import proprio_from_raw_obs
 from flip_rl.envs.raw_env import make_raw_env
 from flip_rl.envs.rendering import render_context_for_this_thread, set_antialias, upright
 from flip_rl.errors import InputError
@@ -91,8 +93,10 @@ class FlipLiberoEnv(LiberoWrapper):
         expert_idle_steps: int | None = None,
         expert_noise: float | Sequence[float] = 0.0,
         expert_noise_correlation: float = 0.9,
+        object_state: bool = False,
         **kwargs: Any,
     ):
+        self.object_state = bool(object_state)
         self.expert = expert
         self.expert_idle_steps = expert_idle_steps
         self.expert_noise = _noise_scale(expert_noise)
@@ -135,7 +139,7 @@ class FlipLiberoEnv(LiberoWrapper):
         obs = self._raw_reset(env)
         state_dim = int(env.sim.get_state().flatten().shape[0])
         observation = Composite(
-            proprio=Unbounded(shape=(PROPRIO_DIM,), dtype=torch.float32, device=self.device),
+            proprio=Unbounded(shape=self._proprio(obs).shape, dtype=torch.float32, device=self.device),
             sim_state=Unbounded(shape=(state_dim,), dtype=torch.float64, device=self.device),
             fixture_pose=Unbounded(
                 shape=(len(fixture_body_ids(env.sim.model)), POSE_DIM),
@@ -203,12 +207,23 @@ class FlipLiberoEnv(LiberoWrapper):
             frames.append(torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1))
         return torch.stack(frames)
 
+    def _proprio(self, obs: dict) -> np.ndarray:
+        """The 15-D proprio vector, followed by LIBERO's ``object-state`` vector if ``object_state``."""
+        proprio = proprio_from_raw_obs(obs)
+        if not self.object_state:
+            return proprio
+        if "object-state" not in obs:
+            raise InputError(
+                f"env.object_state=true: {getattr(self.task, 'name', 'this task')} has no 'object-state' observation"
+            )
+        return np.concatenate([proprio, np.asarray(obs["object-state"], dtype=np.float32).reshape(-1)])
+
     def _read_obs(self, obs: dict, *, success: bool) -> TensorDict:
         self.last_raw_obs = obs
         out = TensorDict(
             {
                 "obs": {
-                    "proprio": torch.from_numpy(proprio_from_raw_obs(obs)),
+                    "proprio": torch.from_numpy(self._proprio(obs)),
                     "sim_state": torch.from_numpy(self._env.sim.get_state().flatten().astype(np.float64)),
                     "fixture_pose": torch.from_numpy(fixture_poses(self._env.sim.model)),
                 },

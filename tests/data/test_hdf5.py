@@ -199,3 +199,18 @@ def test_not_hdf5_and_missing(tmp_path):
         validate_libero_hdf5(junk)
     with pytest.raises(HDF5FormatError, match="no such file"):
         validate_libero_hdf5(tmp_path / "nope.hdf5")
+
+
+def test_round_trip_object_state(tmp_path):
+    """Proprio longer than LIBERO's 15 values (env.object_state) keeps its extra columns in obs/object."""
+    rows = _rows(6, seed=3)
+    extra = torch.rand(6, 4, generator=torch.Generator().manual_seed(1))
+    rows.set(PROPRIO, torch.cat([rows.get(PROPRIO), extra], -1))
+    path = tmp_path / "object_state_demo.hdf5"
+    write_libero_hdf5(path, [episode_from_rows(rows, views=VIEWS)], _header())
+    with h5py.File(path) as f:
+        assert f["data/demo_0/obs/object"].shape == (6, 4)
+        assert f["data/demo_0/obs/joint_states"].shape == (6, 7)
+    ((meta, back),) = list(load_episodes(path))
+    assert meta["proprio_dim"] == 19
+    assert torch.allclose(back[PROPRIO], rows[PROPRIO], atol=1e-6)

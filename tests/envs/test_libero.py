@@ -87,3 +87,34 @@ def test_no_camera_env():
         assert rollout["next", "truncated"][4].item() and rollout.shape[0] == 10
     finally:
         env.close()
+
+
+def test_object_state_extends_proprio():
+    """env.object_state: proprio = the 15 robot values, then LIBERO's object-state vector of that step."""
+    from flip_rl.envs.observations import PROPRIO_DIM, proprio_from_raw_obs
+
+    env = make_libero_env(
+        "libero_10",
+        5,
+        views=(),
+        init_state_id=0,
+        max_episode_steps=5,
+        object_state=True,
+        env_kwargs={"hard_reset": False},
+    )
+    try:
+        td = env.rand_step(env.reset())
+        raw = env.last_raw_obs
+        n_objects = raw["object-state"].shape[0]
+        assert n_objects == 28  # task 5: the book and the mug, 14 values each
+        proprio = td["next", "obs", "proprio"]
+        assert proprio.shape == (PROPRIO_DIM + n_objects,)
+        assert env.observation_spec["obs", "proprio"].shape == proprio.shape
+        assert torch.equal(proprio[:PROPRIO_DIM], torch.from_numpy(proprio_from_raw_obs(raw)))
+        assert torch.allclose(proprio[PROPRIO_DIM:], torch.from_numpy(raw["object-state"]).float())
+        assert torch.allclose(
+            proprio[PROPRIO_DIM : PROPRIO_DIM + 3], torch.from_numpy(raw["black_book_1_pos"]).float()
+        )
+        check_env_specs(env)
+    finally:
+        env.close()
