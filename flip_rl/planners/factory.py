@@ -1,6 +1,6 @@
 """Factories: the world model from trained checkpoints (or small random real modules), and its env.
 
-shapes = WorldShapes.from_store_meta(store.meta, history=cfg.data.history)
+shapes = WorldShapes.from_spec(DataSpec.from_store(store, history=cfg.data.history))
 wm = load_world_model("runs/tiny", cfg.planner)          # <dir>/action, <dir>/dynamics, <dir>/value
 env = make_world_model_env(wm, shapes)
 planner = BeamSearchPlanner(env, cfg.planner)
@@ -18,6 +18,7 @@ import torch
 from tensordict import TensorDictBase
 
 from flip_rl.config import FlipConfig, PlannerConfig
+from flip_rl.data.spec import DataSpec
 from flip_rl.errors import InputError
 from flip_rl.modules.action import ActionShapes, load_action_module, make_action_module
 from flip_rl.modules.autoencoder import LatentAutoencoder
@@ -41,22 +42,16 @@ class WorldShapes:
     embedding_dim: int
 
     @classmethod
+    def from_spec(cls, spec: DataSpec) -> WorldShapes:
+        """The world model's view of a store's :class:`~flip_rl.data.spec.DataSpec`."""
+        return cls(
+            spec.history, spec.views, spec.image_size, spec.horizon, spec.num_points, spec.embedding_dim
+        )
+
+    @classmethod
     def from_store_meta(cls, meta: dict[str, Any], history: int) -> WorldShapes:
-        """From a clip store's ``meta`` (image_size, views, grid, horizon, embedding_dim)."""
-        try:
-            views = meta["views"]
-            return cls(
-                history=int(history),
-                views=len(views) if isinstance(views, list | tuple) else int(views),
-                image_size=int(meta["image_size"]),
-                horizon=int(meta["horizon"]),
-                num_points=int(meta["grid"]) ** 2,
-                embedding_dim=int(meta["embedding_dim"]),
-            )
-        except KeyError as e:
-            raise InputError(
-                f"store meta lacks {e.args[0]!r}; expected image_size, views, grid, horizon, embedding_dim"
-            ) from None
+        """From a clip store's ``meta`` (image_size, views, grid, horizon, embedding_dim); InputError if not."""
+        return cls.from_spec(DataSpec.from_meta(meta, history))
 
 
 def _module_dir(ckpt_dir: Path, name: str) -> Path:

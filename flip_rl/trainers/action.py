@@ -22,7 +22,8 @@ from tensordict import TensorDictBase
 from torch import nn
 
 from flip_rl.config import ActionConfig
-from flip_rl.data.schema import FLOW_POINTS, FLOW_VISIBLE, HISTORY_PIXELS, LANGUAGE_EMBEDDING
+from flip_rl.data.schema import FLOW_POINTS, FLOW_VISIBLE, HISTORY_PIXELS
+from flip_rl.data.spec import DataSpec
 from flip_rl.data.store import open_store
 from flip_rl.errors import InputError
 from flip_rl.io import write_text_atomic
@@ -37,17 +38,9 @@ from flip_rl.viz.media import write_png
 NAME = "action"
 
 
-def shapes_from_store(store: Any) -> ActionShapes:
-    """The action module's data shapes, read from one sampled training batch."""
-    batch = store.sample(1, split="train")
-    pixels, points, lang = batch.get(HISTORY_PIXELS), batch.get(FLOW_POINTS), batch.get(LANGUAGE_EMBEDDING)
-    return ActionShapes(
-        history=int(pixels.shape[1]),
-        horizon=int(points.shape[2]),
-        views=int(points.shape[1]),
-        embedding_dim=int(lang.shape[-1]),
-        image_size=int(pixels.shape[-1]),
-    )
+def action_shapes(spec: DataSpec) -> ActionShapes:
+    """The action module's data shapes (h, L, V, E, H) of a store's :class:`~flip_rl.data.spec.DataSpec`."""
+    return ActionShapes(spec.history, spec.horizon, spec.views, spec.embedding_dim, spec.image_size)
 
 
 def _arch_config(acfg: ActionConfig, shapes: ActionShapes) -> dict[str, Any]:
@@ -117,7 +110,8 @@ def train(cfg: Any, store: Any, run_dir: str | Path, progress: bool = True) -> d
     acfg: ActionConfig = cfg.action
     tcfg = dataclasses.replace(acfg.train, device=section_device(cfg, acfg.train))
     store = open_store(store, cfg)
-    shapes = shapes_from_store(store)
+    # h: what the store samples (it was opened for it), the config's for a store-like object without one
+    shapes = action_shapes(DataSpec.from_store(store, history=getattr(store, "history", cfg.data.history)))
     torch.manual_seed(acfg.train.seed)
     module = make_action_module(acfg, shapes)
     loss = make_action_loss(module)

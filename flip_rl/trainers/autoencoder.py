@@ -23,6 +23,7 @@ from tensordict import TensorDict
 from flip_rl.checkpoint import CheckpointManager
 from flip_rl.config import AutoencoderConfig, FlipConfig
 from flip_rl.data.schema import FUTURE_PIXELS, HISTORY_PIXELS
+from flip_rl.data.spec import DataSpec
 from flip_rl.data.store import ClipStore
 from flip_rl.errors import InputError
 from flip_rl.io import atomic_path, write_text_atomic
@@ -49,15 +50,6 @@ def open_store(store: Any, cfg: FlipConfig) -> Any:
             action_horizon=cfg.policy.action_horizon,
         )
     return store
-
-
-def image_size_of(store: Any) -> int:
-    size = store.meta["image_size"]
-    if isinstance(size, list | tuple):
-        if size[0] != size[-1]:
-            raise InputError(f"clip store image_size={size}: the dynamics module needs square frames")
-        size = size[0]
-    return int(size)
 
 
 def sample_frames(
@@ -100,7 +92,7 @@ def train(cfg: FlipConfig, store: Any, run_dir: str | Path, progress: bool = Tru
     store = open_store(store, cfg)
     acfg = cfg.autoencoder
     tcfg = dataclasses.replace(acfg.train, device=section_device(cfg, acfg.train))
-    ae = LatentAutoencoder(acfg, image_size_of(store))
+    ae = LatentAutoencoder(acfg, DataSpec.from_store(store, history=cfg.data.history).image_size)
     run_dir = Path(run_dir)
     gen = torch.Generator().manual_seed(rank_seed(cfg.seed))  # each torchrun rank its own frames
     summary: dict[str, Any] = {"name": "autoencoder", "kind": acfg.kind}

@@ -39,6 +39,7 @@ from flip_rl.data.schema import (
     PIXELS,
     TASK_INDEX,
 )
+from flip_rl.data.spec import DataSpec
 from flip_rl.errors import InputError
 from flip_rl.io import atomic_path, write_text_atomic
 from flip_rl.metrics.video import video_metrics
@@ -138,19 +139,6 @@ class LatentClipCache:
         )
 
 
-def data_shapes(cfg: FlipConfig, store: Any) -> dict[str, int]:
-    """The shapes the dynamics module is built for, from the store's meta and the config."""
-    meta = store.meta
-    views = meta["views"]
-    return {
-        "image_size": ae_trainer.image_size_of(store),
-        "views": len(views) if isinstance(views, list | tuple) else int(views),
-        "history": cfg.data.history,
-        "horizon": int(meta.get("horizon", cfg.annotate.horizon)),
-        "embedding_dim": int(meta.get("embedding_dim", torch.as_tensor(store.language_table).shape[-1])),
-    }
-
-
 def checkpoint_config(
     module: FlowConditionedVideoDiT, cfg: DynamicsConfig, acfg: AutoencoderConfig
 ) -> dict[str, Any]:
@@ -193,15 +181,15 @@ def train(
     run_dir = Path(run_dir)
     dcfg = cfg.dynamics
     tcfg = dataclasses.replace(dcfg.train, device=section_device(cfg, dcfg.train))
-    shapes = data_shapes(cfg, store)
+    spec = DataSpec.from_store(store, history=cfg.data.history)
     ae = autoencoder_for(cfg, store, run_dir, progress)
     torch.manual_seed(cfg.seed)
-    module = build_dynamics_module(dcfg, ae, shapes)
+    module = build_dynamics_module(dcfg, ae, dataclasses.asdict(spec))
     loss = DynamicsLoss(module, dcfg)
     gen = torch.Generator().manual_seed(rank_seed(cfg.seed))  # each torchrun rank its own clips
     if dcfg.cache_latents:  # encoded on the training device, kept on the CPU
         ae.to(tcfg.device)
-        cache = LatentClipCache(store, ae, "train", shapes["history"], shapes["horizon"], progress)
+        cache = LatentClipCache(store, ae, "train", spec.history, spec.horizon, progress)
         if progress:
             print(f"[dynamics] latent cache: {len(cache)} frames, {cache.nbytes / 2**20:.1f} MiB")
 

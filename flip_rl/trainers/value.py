@@ -19,7 +19,8 @@ from typing import Any
 import torch
 
 from flip_rl.checkpoint import CheckpointError, read_meta
-from flip_rl.config import ValueConfig
+from flip_rl.config import DataConfig, ValueConfig
+from flip_rl.data.spec import DataSpec
 from flip_rl.data.store import open_store
 from flip_rl.data.value_samples import (
     LIVSubtrajectorySampler,
@@ -45,17 +46,6 @@ def value_config(cfg: Any) -> ValueConfig:
     if not isinstance(vcfg, ValueConfig):
         raise InputError(f"value trainer: expected a FlipConfig or ValueConfig, got {type(cfg).__name__}")
     return vcfg
-
-
-def _store_shapes(store: Any) -> tuple[int, int]:
-    meta = store.meta
-    try:
-        image_size = meta["image_size"]
-        image_size = int(image_size[0] if isinstance(image_size, (list, tuple)) else image_size)
-    except (KeyError, TypeError, IndexError) as e:
-        raise InputError(f"clip store meta: expected an 'image_size' entry, got {sorted(meta)}") from e
-    embedding_dim = int(meta.get("embedding_dim", torch.as_tensor(store.language_table).shape[-1]))
-    return image_size, embedding_dim
 
 
 # ValueConfig fields added after checkpoints were first written, with the value those checkpoints were
@@ -147,7 +137,10 @@ def train(cfg: Any, store: Any, run_dir: str | Path) -> dict[str, Any]:
     """
     vcfg = value_config(cfg)
     store = open_store(store, cfg)
-    image_size, embedding_dim = _store_shapes(store)
+    # neither h nor flows are used (the value module reads its own clips of frames): an episode store will do
+    data = getattr(cfg, "data", DataConfig())
+    spec = DataSpec.from_store(store, history=data.history, flows=False)
+    image_size, embedding_dim = spec.image_size, spec.embedding_dim
     tcfg = dataclasses.replace(vcfg.train, device=_device(cfg, vcfg))
     module = build_value_module(vcfg, image_size, embedding_dim)
     loss = LIVLoss(module, vcfg)
