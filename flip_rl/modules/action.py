@@ -44,6 +44,7 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+from diffusers.utils.torch_utils import randn_tensor
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
 from tensordict.utils import NestedKey
@@ -81,6 +82,7 @@ IN_KEYS = (HISTORY_PIXELS, FLOW_POINTS, LANGUAGE_EMBEDDING)  # history, query / 
 OUT_KEYS = (PRED_FLOW_POINTS, PRED_FLOW_SCALE, PRED_FLOW_DIRECTION, PRED_FLOW_VISIBLE)
 
 VARIANTS = ("cvae", "abs", "noaux", "diffusion")
+GeneratorArg = torch.Generator | Sequence[torch.Generator] | None
 
 
 def visible_in_image(points: torch.Tensor, height: int, width: int) -> torch.Tensor:
@@ -432,9 +434,15 @@ class FlowCVAE(PretrainedActionModule, TensorDictModuleBase):
         return self.flow_from_tokens(ctx, query_out)
 
     def sample_prior(
-        self, n: int, device: torch.device | str = "cpu", generator: torch.Generator | None = None
+        self, n: int, device: torch.device | str = "cpu", generator: GeneratorArg = None
     ) -> torch.Tensor:
-        """n latents from N(0, I), n×Z."""
+        """n latents from N(0, I), n×Z; ``generator``: one, or n (latent i drawn from generator i)."""
+        if isinstance(generator, Sequence):  # one per row (diffusers' convention)
+            if len(generator) != n:
+                raise InputError(f"sample_prior: {len(generator)} generators for {n} latents")
+            return randn_tensor(
+                (n, self.cfg.latent_dim), generator=list(generator), device=torch.device(device)
+            )
         return torch.randn(n, self.cfg.latent_dim, generator=generator, device=device)
 
     # -- TensorDict interface ------------------------------------------------------------------------
@@ -446,9 +454,13 @@ class FlowCVAE(PretrainedActionModule, TensorDictModuleBase):
 
     @torch.no_grad()
     def generate(
-        self, tensordict: TensorDictBase, num_samples: int, generator: torch.Generator | None = None
+        self, tensordict: TensorDictBase, num_samples: int, generator: GeneratorArg = None
     ) -> torch.Tensor:
-        """``num_samples`` flows per element, B×N×V×L×K×2 px, decoded in one batched call of B·N latents."""
+        """``num_samples`` flows per element, B×N×V×L×K×2 px, decoded in one batched call of B·N latents.
+
+        ``generator``: one, or B·N (row-major: element b, sample n → b·N + n), one per latent, so an
+        element's flows do not depend on the elements beside it.
+        """
         if num_samples < 1:
             raise InputError(f"generate: num_samples must be >= 1, got {num_samples}")
         ctx = self.encode_context(tensordict).repeat(num_samples)

@@ -161,11 +161,20 @@ class FlowDiffusion(PretrainedActionModule, TensorDictModuleBase):
 
     @torch.no_grad()
     def generate(
-        self, tensordict: TensorDictBase, num_samples: int, generator: torch.Generator | None = None
+        self,
+        tensordict: TensorDictBase,
+        num_samples: int,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
     ) -> torch.Tensor:
-        """``num_samples`` flows per element, B×N×V×L×K×2 px, denoised together as one batch of B·N."""
+        """``num_samples`` flows per element, B×N×V×L×K×2 px, denoised together as one batch of B·N.
+
+        ``generator``: one, or a list (B·N, one per row, as the planner passes them): the first of a list
+        draws the noise of all rows, so here an element's flows do depend on the elements beside it.
+        """
         if num_samples < 1:
             raise InputError(f"generate: num_samples must be >= 1, got {num_samples}")
+        if isinstance(generator, Sequence):
+            generator = generator[0] if len(generator) else None
         ctx = self.encode_context(tensordict).repeat(num_samples)
         points = self.sample(ctx, generator).points
         return points.view(-1, num_samples, *points.shape[1:])

@@ -555,23 +555,24 @@ class FlowConditionedVideoDiT(Pretrained, TensorDictModule):
         return self.module.encode_history(td.get(self.in_keys[0]))
 
     @torch.no_grad()
-    def generate(
+    def generate_latents(
         self,
         td: TensorDictBase,
         num_inference_steps: int | None = None,
-        generator: torch.Generator | list[torch.Generator] | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
         guidance_scale: float | None = None,
         history_encoding: torch.Tensor | None = None,
         sampler: str | None = None,
-    ) -> TensorDictBase:
-        """Sample the next L frames for every row of ``td`` (one batched call); writes and returns ``td``.
+    ) -> torch.Tensor:
+        """Sample the future latents B×L×V×C×h×w of every row of ``td`` (one batched call); writes nothing.
 
+        ``num_inference_steps`` / ``guidance_scale``: default ``cfg``'s. ``generator``: one, or one per row.
         ``history_encoding``: latents from :meth:`encode_history` with one row per row of ``td`` (index
         them for candidates), or None to use ``td["history","latents"]`` or to encode the history pixels.
+        ``sampler``: one of :data:`SAMPLERS` (default ``cfg.sampler``).
         """
         g = self.module
         pixels_key, points_key, visible_key, language_key = self.in_keys
-        frames_key, latents_key = self.out_keys
         steps = g.cfg.num_inference_steps if num_inference_steps is None else int(num_inference_steps)
         scale = g.cfg.guidance_scale if guidance_scale is None else float(guidance_scale)
         b = td.batch_size[0]
@@ -596,11 +597,31 @@ class FlowConditionedVideoDiT(Pretrained, TensorDictModule):
         if language.shape != (b, g.embedding_dim):
             raise InputError(f"{language_key}: expected {b}×{g.embedding_dim}, got {tuple(language.shape)}")
         check_finite(language, language_key)
-        latents = g.sample_latents(
-            history_encoding, points, visible, language, steps, generator, scale, sampler
+        if isinstance(generator, Sequence):
+            generator = list(generator)
+        return g.sample_latents(history_encoding, points, visible, language, steps, generator, scale, sampler)
+
+    @torch.no_grad()
+    def generate(
+        self,
+        td: TensorDictBase,
+        num_inference_steps: int | None = None,
+        generator: torch.Generator | Sequence[torch.Generator] | None = None,
+        guidance_scale: float | None = None,
+        history_encoding: torch.Tensor | None = None,
+        sampler: str | None = None,
+    ) -> TensorDictBase:
+        """Sample the next L frames for every row of ``td`` (one batched call); writes and returns ``td``.
+
+        The arguments are :meth:`generate_latents`'; writes the latents at ``out_keys[1]`` and their decoded
+        frames B×L×V×3×H×W uint8 at ``out_keys[0]``.
+        """
+        frames_key, latents_key = self.out_keys
+        latents = self.generate_latents(
+            td, num_inference_steps, generator, guidance_scale, history_encoding, sampler
         )
         td.set(latents_key, latents)
-        td.set(frames_key, g.autoencoder.decode_frames(latents))
+        td.set(frames_key, self.module.autoencoder.decode_frames(latents))
         return td
 
     def forward(self, tensordict: TensorDictBase, *args, **kwargs) -> TensorDictBase:

@@ -442,6 +442,11 @@ class LIVValue(Pretrained, TensorDictModule):
     def value_scale(self) -> float:
         return self.module.value_scale
 
+    @property
+    def frames_read(self) -> tuple[int, int]:
+        """(clip length c, view v): :meth:`score` reads only the last c frames of view v."""
+        return self.module.clip_length, self.module.view
+
     def encode_language(self, language_embedding: torch.Tensor) -> torch.Tensor:
         """``B×E`` → unit latents ``B×D``; reuse them in :meth:`score` (``language_latent=``)."""
         return self.module.encode_language(language_embedding)

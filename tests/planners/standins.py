@@ -1,6 +1,7 @@
 """Small deterministic stand-ins for the action, dynamics and value modules, and fixtures built on them.
 
-They implement the interfaces :class:`flip_rl.planners.world_model.FlipWorldModel` relies on, draw their
+They implement the protocols of :mod:`flip_rl.planners.protocols` (what
+:class:`flip_rl.planners.world_model.FlipWorldModel` calls), draw their
 noise with diffusers' ``randn_tensor`` (per-row generators honoured) and compute every output row from
 that row alone, so batched and per-row calls agree bit for bit:
 
@@ -17,7 +18,14 @@ from diffusers.utils.torch_utils import randn_tensor
 from tensordict import TensorDict
 from torch import nn
 
-from flip_rl.data.schema import FLOW_POINTS, FLOW_VISIBLE, HISTORY_PIXELS, LANGUAGE_EMBEDDING, grid_points
+from flip_rl.data.schema import (
+    FLOW_POINTS,
+    FLOW_VISIBLE,
+    HISTORY_PIXELS,
+    LANGUAGE_EMBEDDING,
+    PRED_FUTURE_PIXELS,
+    grid_points,
+)
 from flip_rl.planners.world_model import FlipWorldModel
 from flip_rl.planners.world_model_env import FlipWorldModelEnv
 
@@ -25,6 +33,8 @@ SHAPES = dict(history=2, views=2, image_size=16, horizon=3, num_points=4, embedd
 
 
 class StandInAction(nn.Module):
+    in_keys = (HISTORY_PIXELS, FLOW_POINTS, LANGUAGE_EMBEDDING)
+
     def __init__(self, horizon: int, speed: float = 1.5) -> None:
         super().__init__()
         self.horizon = horizon
@@ -43,14 +53,30 @@ class StandInAction(nn.Module):
 
 
 class StandInDynamics(nn.Module):
+    in_keys = (HISTORY_PIXELS, FLOW_POINTS, FLOW_VISIBLE, LANGUAGE_EMBEDDING)
+    out_keys = (PRED_FUTURE_PIXELS,)
+
     def __init__(self, gain: float = 20.0, noise: float = 2.0) -> None:
         super().__init__()
         self.gain = nn.Parameter(torch.tensor(gain))
         self.noise = noise
         self.calls: list[int] = []  # rows per call, to check batching
 
-    def generate(self, td: TensorDict, num_inference_steps: int, generator=None) -> TensorDict:
-        history, flows = td.get(HISTORY_PIXELS), td.get(FLOW_POINTS)  # B×h×V×3×H×W, B×V×L×K×2
+    def encode_history(self, td: TensorDict) -> torch.Tensor:
+        """The "encoding" is the history pixels themselves."""
+        return td.get(HISTORY_PIXELS)
+
+    def generate(
+        self,
+        td: TensorDict,
+        num_inference_steps: int,
+        generator=None,
+        *,
+        history_encoding: torch.Tensor | None = None,
+        sampler: str | None = None,
+    ) -> TensorDict:
+        history = td.get(HISTORY_PIXELS) if history_encoding is None else history_encoding  # B×h×V×3×H×W
+        flows = td.get(FLOW_POINTS)  # B×V×L×K×2
         assert td.get(FLOW_VISIBLE).shape == flows.shape[:-1]
         self.calls.append(history.shape[0])
         b, length = flows.shape[0], flows.shape[2]
@@ -59,19 +85,32 @@ class StandInDynamics(nn.Module):
         noise = randn_tensor((b, length, *last.shape[1:]), generator=generator) * self.noise
         frames = last[:, None] + self.gain * du[:, :, None, None, None, None] + noise
         frames = frames.round().clamp(0, 255).to(torch.uint8)
-        td.set(("pred_future", "pixels"), frames)
+        td.set(PRED_FUTURE_PIXELS, frames)
         return td
 
 
 class StandInValue(nn.Module):
+    frames_read = None  # the last frame of every view
+
     def __init__(self, embedding_dim: int) -> None:
         super().__init__()
         self.lang = nn.Parameter(torch.linspace(0, 0.01, embedding_dim))
         self.calls: list[int] = []
 
-    def score(self, frames: torch.Tensor, language: torch.Tensor) -> torch.Tensor:
+    def encode_language(self, language: torch.Tensor) -> torch.Tensor:
+        """The "latent" is the embedding itself (D = E)."""
+        return language
+
+    def score(
+        self,
+        frames: torch.Tensor,
+        language: torch.Tensor | None = None,
+        *,
+        language_latent: torch.Tensor | None = None,
+    ) -> torch.Tensor:
         self.calls.append(frames.shape[0])
-        return frames[:, -1].float().mean(dim=(1, 2, 3, 4)) / 255.0 + language @ self.lang
+        latent = self.encode_language(language) if language_latent is None else language_latent
+        return frames[:, -1].float().mean(dim=(1, 2, 3, 4)) / 255.0 + latent @ self.lang
 
 
 def make_world_model(**kw) -> FlipWorldModel:

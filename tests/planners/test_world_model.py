@@ -60,11 +60,11 @@ def test_history_index_maps_candidates_to_histories_and_encodes_once():
 
         def encode_history(self, td):
             self.encoded.append(td.batch_size[0])
-            return td.get(HISTORY_PIXELS).float()
+            return super().encode_history(td)
 
-        def generate(self, td, num_inference_steps, generator=None, history_encoding=None):
-            assert torch.equal(history_encoding, td.get(HISTORY_PIXELS).float())
-            return super().generate(td, num_inference_steps, generator)
+        def generate(self, td, num_inference_steps, generator=None, *, history_encoding=None, sampler=None):
+            assert torch.equal(history_encoding, td.get(HISTORY_PIXELS))
+            return super().generate(td, num_inference_steps, generator, history_encoding=history_encoding)
 
     dyn = EncodingDynamics()
     wm = FlipWorldModel(StandInAction(SHAPES["horizon"]), dyn, StandInValue(SHAPES["embedding_dim"]))
@@ -83,7 +83,9 @@ def test_visibility_is_inside_the_image():
 def test_bad_inputs_raise_clear_errors():
     with pytest.raises(InputError, match="amp_dtype"):
         make_world_model(amp_dtype="fp8")
-    with pytest.raises(InputError, match="no score"):
+    with pytest.raises(
+        InputError, match="Linear has no encode_language, no frames_read, no score: .*ClipScorer"
+    ):
         FlipWorldModel(StandInAction(3), StandInDynamics(), torch.nn.Linear(2, 2))
     wm = make_world_model()
     hist, query, lang = _inputs(2)
@@ -95,9 +97,9 @@ def test_bad_inputs_raise_clear_errors():
 
 def test_modules_handed_in_keep_their_grads_and_training_mode():
     class ModeRecordingValue(StandInValue):
-        def score(self, frames, language):
+        def score(self, frames, language=None, *, language_latent=None):
             self.seen_training = self.training
-            return super().score(frames, language)
+            return super().score(frames, language, language_latent=language_latent)
 
     action, dynamics = StandInAction(SHAPES["horizon"]), StandInDynamics()
     value = ModeRecordingValue(SHAPES["embedding_dim"])
