@@ -23,6 +23,7 @@ _HANDLERS: dict[str, str] = {
     "viz": "flip_rl.viz.dispatch:cli_viz",
     "plan": "flip_rl.planners.long_horizon:cli_plan",
     "finetune": "flip_rl.collectors.finetune:cli_finetune",
+    "recover": "flip_rl.collectors.recovery:cli_recover",
     "verify": "flip_rl.data.store:cli_verify",
 }
 
@@ -116,6 +117,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--store", required=True)
     p.add_argument("--ckpt-dir", required=True)
     p.add_argument("--rounds", type=int, default=1)
+    _add_config_args(p)
+
+    # -- recover --------------------------------------------------------------------------------
+    p = sub.add_parser("recover", help="the policy acts, the scripted expert takes over: recovery demos")
+    p.add_argument("--ckpt", required=True, help="policy checkpoint (run dir, ckpt/ or a pretrained dir)")
+    p.add_argument("--out", required=True, help="output folder of the recovery demos (LIBERO HDF5)")
+    p.add_argument("--tasks", type=int, nargs="+", required=True, help="task ids")
+    p.add_argument("--init-states", required=True, help="the policy's start states, e.g. 0-29 (not eval's)")
+    p.add_argument("--per-episode", type=int, default=2, help="takeover states per policy episode")
+    p.add_argument("--min-step", type=int, default=10, help="no takeover before this step")
+    p.add_argument("--workers", type=int, default=1, help="env processes (policy episodes and expert runs)")
     _add_config_args(p)
 
     # -- verify -----------------------------------------------------------------------------------

@@ -52,7 +52,7 @@ from tqdm.auto import tqdm
 
 from flip_rl.collectors.agent import REPLANNED, ActingAgent
 from flip_rl.config import FlipConfig
-from flip_rl.data.schema import PIXELS
+from flip_rl.data.schema import ACTION, FIXTURE_POSE, PIXELS, SIM_STATE
 from flip_rl.errors import InputError
 from flip_rl.io import exclusive_lock, write_text_atomic
 
@@ -357,6 +357,8 @@ def run_task_parallel(
     desc: str = "episodes",
     *,
     on_episode: Callable[[dict[str, Any]], None] | None = None,
+    keep: dict[int, TensorDictBase] | None = None,
+    keep_keys: Sequence[Any] = (SIM_STATE, FIXTURE_POSE, ACTION),
 ) -> list[dict[str, Any]]:
     """Run one episode per init state in ``init_states`` in ``workers`` env processes (TorchRL ``ParallelEnv``
     of ``make_env``, a picklable callable building an :class:`AgentEnv`); per-episode results as
@@ -366,7 +368,9 @@ def run_task_parallel(
     at the next init state not handed out yet, or left out of the following steps (``"_step"`` mask)
     when none is left. ``seeds(i)`` → (policy seed, planner seed) of the episode at init state ``i``
     (:meth:`~flip_rl.collectors.agent.ActingAgent.seed_row`). ``seconds`` is the episode's wall-clock
-    time, shared with the episodes running beside it. ``on_episode(result)`` runs as each one ends."""
+    time, shared with the episodes running beside it. ``on_episode(result)`` runs as each one ends.
+    ``keep``: a dict that receives each episode's steps as ``keep[init_state]`` (TensorDict[T] of
+    ``keep_keys``: the observation at each step and the action taken there)."""
     queue = [int(i) for i in init_states]
     workers = min(int(workers), len(queue))
     threads = torch.get_num_threads()
@@ -376,6 +380,7 @@ def run_task_parallel(
     row_init: list[int | None] = [None] * workers
     row_t0 = [0.0] * workers
     row_frames: list[list[TensorDictBase]] = [[] for _ in range(workers)]
+    row_kept: list[list[TensorDictBase]] = [[] for _ in range(workers)]
     row_length = [0] * workers
     row_success = [False] * workers
     active = torch.zeros(workers, dtype=torch.bool)
@@ -390,6 +395,7 @@ def run_task_parallel(
             0,
             False,
         )
+        row_kept[w] = []
         agent.seed_row(w, *seeds(init))
         agent.plan_log[:] = [p for p in agent.plan_log if p.get("row") != w]
         active[w] = True
@@ -412,6 +418,9 @@ def run_task_parallel(
             traj = torch.stack(row_frames[w])
             _write_video(video_dir, desc, result, episode_frames(traj, agent, plans=plans))
         row_frames[w] = []
+        if keep is not None and row_kept[w]:
+            keep[int(row_init[w])] = torch.stack(row_kept[w])
+        row_kept[w] = []
         out.append(result)
         if on_episode is not None:
             on_episode(result)
@@ -434,6 +443,9 @@ def run_task_parallel(
             if video_dir is not None:
                 for w in active.nonzero().reshape(-1).tolist():
                     row_frames[w].append(td[w].select(PIXELS, REPLANNED).clone())
+            if keep is not None:
+                for w in active.nonzero().reshape(-1).tolist():
+                    row_kept[w].append(td[w].select(*keep_keys).clone())
             td = env.step(td)
             nxt = td.get("next")
             done = nxt.get("done").reshape(workers).cpu() & active

@@ -91,6 +91,8 @@ class ExpertEnvFactory:
     expert_noise: float | list[float] = 0.0
     expert_noise_correlation: float = 0.9
     object_state: bool = False  # proprio followed by LIBERO's object-state vector (env.object_state)
+    # registered start states (ids >= START_STATE_BASE): id -> (flattened MuJoCo state, fixture poses K×7)
+    start_states: dict[int, tuple[Any, Any]] | None = None
 
     def __call__(self) -> Any:
         from flip_rl.envs.libero import make_libero_env
@@ -112,6 +114,8 @@ class ExpertEnvFactory:
             expert_noise_correlation=self.expert_noise_correlation,
             object_state=self.object_state,
         )
+        for index, (state, pose) in (self.start_states or {}).items():
+            env.register_start_state(index, state, pose)
         env.set_init_state_sequence(self.init_state_ids)
         return env
 
@@ -183,8 +187,13 @@ def collect_task(
     progress: bool = True,
     position: int = 0,
     workers: int = 1,
+    start_states: dict[int, tuple[Any, Any]] | None = None,
 ) -> dict[str, Any]:
     """Collect up to ``episodes`` successful demos of one task (module docstring). Returns a summary dict.
+
+    ``start_states`` (id >= ``START_STATE_BASE`` -> (flattened MuJoCo state, fixture poses K×7)): start the
+    expert from these states instead of LIBERO's init states, each tried once and without settle steps (e.g.
+    states a policy reached, mid-motion: :mod:`flip_rl.collectors.recovery`).
 
     ``workers > 1`` runs that many env processes through TorchRL's ``MultiAsyncCollector`` (each with
     its own share of the init states); ``collect_cfg.backend="ray"`` runs ``workers`` Ray actors through
@@ -228,14 +237,18 @@ def collect_task(
     from flip_rl.envs.libero_tasks import init_states
 
     placements = check_placements(collect_cfg.placements)
-    if placements == "random":  # fresh placements by LIBERO's sampler, seeded by the id: never run out
+    if start_states is not None:  # registered start states: each tried once, in id order
+        n_states = len(start_states)
+        candidates = [i for i in sorted(start_states) if i not in used]
+    elif placements == "random":  # fresh placements by LIBERO's sampler, seeded by the id: never run out
         first = RANDOM_PLACEMENT_BASE + int(init_state_offset)
         n_states = first + len(used) + max(need, need * int(collect_cfg.max_attempts_factor))
         candidates = [i for i in range(first, n_states) if i not in used]
     else:
         n_states = len(init_states(suite, task_id))
         candidates = [i for i in range(int(init_state_offset), n_states) if i not in used]
-    candidates = candidates[: max(need, need * int(collect_cfg.max_attempts_factor))]
+    if start_states is None:
+        candidates = candidates[: max(need, need * int(collect_cfg.max_attempts_factor))]
     if not candidates:
         raise InputError(
             f"{task.name}: no unused init states left from offset {init_state_offset} "
@@ -249,7 +262,7 @@ def collect_task(
             suite,
             task_id,
             candidates[k :: max(1, workers)],
-            settle_steps=env_cfg.settle_steps,
+            settle_steps=env_cfg.settle_steps if start_states is None else 0,  # a start state is mid-motion
             max_steps=collect_cfg.max_steps,
             idle_steps=collect_cfg.steps_after_finished,
             env_kwargs=env_kwargs,
@@ -257,6 +270,9 @@ def collect_task(
             expert_noise=list(collect_cfg.action_noise),
             expert_noise_correlation=collect_cfg.action_noise_correlation,
             object_state=env_cfg.object_state,
+            start_states=None
+            if start_states is None
+            else {i: start_states[i] for i in candidates[k :: max(1, workers)]},
         )
         for k in range(min(max(1, workers), len(candidates)))
     ]

@@ -37,7 +37,7 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data.tensor_specs import Bounded, Categorical, Composite, NonTensor, Unbounded
 from torchrl.envs.libs.libero import LiberoWrapper
 
-from flip_rl.envs.fixtures import POSE_DIM, fixture_body_ids, fixture_poses
+from flip_rl.envs.fixtures import POSE_DIM, fixture_body_ids, fixture_poses, set_fixture_poses
 from flip_rl.envs.libero_tasks import LiberoTask, get_task, init_states
 from flip_rl.envs.observations import proprio_from_raw_obs
 from flip_rl.envs.raw_env import make_raw_env
@@ -66,6 +66,9 @@ EXPERT_ACTION = "expert_action"
 EXPERT_EXECUTED_ACTION = "expert_executed_action"
 # init-state ids from here on are random placements: LIBERO's placement sampler seeded by the id
 RANDOM_PLACEMENT_BASE = 1_000_000
+# init-state ids from here on are registered start states (FlipLiberoEnv.register_start_state): any saved
+# MuJoCo state with its fixtures' poses, e.g. a state a policy reached, for an expert to continue from
+START_STATE_BASE = 2_000_000
 ACTION_DIM = 7  # LIBERO's OSC_POSE action: 3 position, 3 rotation deltas and the gripper command
 
 
@@ -115,6 +118,8 @@ class FlipLiberoEnv(LiberoWrapper):
         self.last_raw_obs: dict[str, np.ndarray] | None = None
         self.current_init_state_id: int | None = None
         self.init_state_sequence: list[int] | None = None  # episode k starts at sequence[k % len]
+        self._start_states: dict[int, tuple[np.ndarray, np.ndarray | None]] = {}
+        self._start_fixture_pose: np.ndarray | None = None
         kwargs.setdefault("flip_image", False)
         super().__init__(env, camera=self.views[0] if self.views else "agentview", **kwargs)
 
@@ -187,9 +192,13 @@ class FlipLiberoEnv(LiberoWrapper):
 
     def _select_init_state(self) -> np.ndarray | None:
         self._placement_seed = None
+        self._start_fixture_pose = None
         if self.init_state_sequence:
             index = int(self.init_state_sequence[self._episode_count % len(self.init_state_sequence)])
             self._current_init_state_index = index
+            if index in self._start_states:
+                state, self._start_fixture_pose = self._start_states[index]
+                return state
             if index >= RANDOM_PLACEMENT_BASE:  # LIBERO's own placement sampler, seeded by the id
                 self._placement_seed = index
                 return None
@@ -286,6 +295,9 @@ class FlipLiberoEnv(LiberoWrapper):
         if seed is not None:  # robosuite's placement samplers draw from NumPy's global generator
             np.random.seed(seed % 2**32)
         env.reset()
+        pose = getattr(self, "_start_fixture_pose", None)
+        if pose is not None:  # a registered start state: its jointless bodies where its episode had them
+            set_fixture_poses(env.sim.model, pose)
         if init_state is not None:
             env.set_init_state(init_state)
         for _ in range(self.settle_steps):
@@ -339,17 +351,49 @@ class FlipLiberoEnv(LiberoWrapper):
         self.init_state_mode = "fixed"
         self.init_state_id = int(index)
 
+    def register_start_state(
+        self, index: int, state: np.ndarray, fixture_pose: np.ndarray | None = None
+    ) -> None:
+        """Make ``index`` (>= ``START_STATE_BASE``) an init state: the flattened MuJoCo ``state`` (S, as
+        ``("obs","sim_state")``) with the jointless bodies at ``fixture_pose`` (K×7, ``("obs","fixture_pose")``;
+        None: where the reset puts them). Start it with :meth:`set_init_state_sequence`; the settle steps
+        still run after it is loaded."""
+        index = int(index)
+        if index < START_STATE_BASE:
+            raise InputError(
+                f"start state id {index}: expected an id >= START_STATE_BASE ({START_STATE_BASE})"
+            )
+        state = np.asarray(state, dtype=np.float64).reshape(-1)
+        dim = int(self._env.sim.get_state().flatten().shape[0])
+        if state.shape != (dim,):
+            raise InputError(
+                f"start state {index}: expected a flattened MuJoCo state of {dim} values, got {state.shape}"
+            )
+        if fixture_pose is not None:
+            fixture_pose = np.asarray(fixture_pose, dtype=np.float64)
+            want = (len(fixture_body_ids(self._env.sim.model)), POSE_DIM)
+            if fixture_pose.shape != want:
+                raise InputError(
+                    f"start state {index}: fixture_pose expected shape {want}, got {fixture_pose.shape}"
+                )
+        self._start_states[index] = (state, fixture_pose)
+
     def set_init_state_sequence(self, indices: Sequence[int]) -> None:
         """Start the next episodes at init states ``indices[0], indices[1], …`` (cycling): LIBERO's fixed
         init states (0 .. n-1), or ids from ``RANDOM_PLACEMENT_BASE`` on, each a fresh placement of the
         task's objects by LIBERO's own sampler under that seed (the same id gives the same placement)."""
         indices = [int(i) for i in indices]
         n = len(self.init_states)
-        bad = [i for i in indices if not (0 <= i < n or i >= RANDOM_PLACEMENT_BASE)]
+        bad = [
+            i
+            for i in indices
+            if not (0 <= i < n or RANDOM_PLACEMENT_BASE <= i < START_STATE_BASE or i in self._start_states)
+        ]
         if not indices or bad:
             raise InputError(
                 f"init state ids {bad or indices} invalid (this task has {n} fixed init states, 0-{n - 1}; "
-                f"random placements are ids >= {RANDOM_PLACEMENT_BASE})"
+                f"random placements are ids {RANDOM_PLACEMENT_BASE}-{START_STATE_BASE - 1}; start states are "
+                f"ids registered with register_start_state)"
             )
         self.init_state_sequence = indices
         self._episode_count = 0
