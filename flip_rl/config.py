@@ -44,8 +44,41 @@ class TrainConfig:
     logger: str = "csv"  # csv | tensorboard | wandb | "" (none)
 
 
+# -- lifetimes -----------------------------------------------------------------------------------------
+# Every field of a module config (AutoencoderConfig, ActionConfig, DynamicsConfig, ValueConfig, PolicyConfig)
+# has one lifetime, recorded in its dataclass field's metadata ({"lifetime": ...}; unmarked fields are "net"):
+#   net    what the network is or what its weights mean (widths, depths, patch sizes, normalisation, the
+#          prediction type and noise schedule it was trained with, the inputs it reads): a checkpoint is
+#          resumed only with the same ones
+#   loss   the training objective: loss weights, loss-only thresholds, the sampling / augmentation the loss
+#          sees (free to change on resume, like train)
+#   train  the nested TrainConfig, and training-run settings beside it (initial weights, caches, paths of
+#          the training inputs)
+#   eval   evaluation and acting: validation batches, sample counts, sampling steps / samplers, keys and
+#          settings read only when the module is used
+# The flat layout (policy.inference_steps=5, the YAML/JSON sections) is unchanged: the lifetime is metadata.
+LIFETIMES = ("net", "loss", "train", "eval")
+
+
+def _lifetime(lifetime: str, default: Any = dataclasses.MISSING, factory: Any = dataclasses.MISSING) -> Any:
+    return field(default=default, default_factory=factory, metadata={"lifetime": lifetime})
+
+
+def _loss(default: Any = dataclasses.MISSING, factory: Any = dataclasses.MISSING) -> Any:
+    return _lifetime("loss", default, factory)
+
+
+def _eval(default: Any = dataclasses.MISSING, factory: Any = dataclasses.MISSING) -> Any:
+    return _lifetime("eval", default, factory)
+
+
+def _run(default: Any = dataclasses.MISSING, factory: Any = dataclasses.MISSING) -> Any:
+    """A training-run setting outside TrainConfig (lifetime ``train``)."""
+    return _lifetime("train", default, factory)
+
+
 def _train(**kw: Any) -> Any:
-    return field(default_factory=lambda: TrainConfig(**kw))
+    return _lifetime("train", factory=lambda: TrainConfig(**kw))
 
 
 @dataclass
@@ -125,16 +158,16 @@ class AutoencoderConfig:
     """Latent autoencoder for the dynamics module (diffusers AutoencoderKL) or raw pixels."""
 
     kind: str = "kl"  # kl (small AutoencoderKL trained here) | pretrained (local SD/SDXL VAE dir) | pixel
-    pretrained_path: str | None = None  # a diffusers AutoencoderKL folder (kind=pretrained)
+    pretrained_path: str | None = _run(None)  # a diffusers AutoencoderKL folder (kind=pretrained)
     latent_channels: int = 4
     # one entry per resolution level; len - 1 downsamplings (3 levels: 64 px → 16×16 latents)
     block_out_channels: list[int] = field(default_factory=lambda: [16, 32, 64])
     layers_per_block: int = 1
     norm_num_groups: int = 16
     mid_attention: bool = False  # the mid-block self-attention of AutoencoderKL
-    kl_weight: float = 1e-6  # β of the KL term (recon is MSE on [-1, 1] pixels)
-    scale_batches: int = 8  # batches of frames used to estimate the latent shift/scale (unit variance)
-    val_batches: int = 2
+    kl_weight: float = _loss(1e-6)  # β of the KL term (recon is MSE on [-1, 1] pixels)
+    scale_batches: int = _run(8)  # batches of frames used to estimate the latent shift/scale (unit variance)
+    val_batches: int = _eval(2)
     # short tiny runs: EMA 0.99 (0.999 would still weigh the random init by 0.999^300 ≈ 0.74)
     train: TrainConfig = _train(steps=300, batch_size=16, lr=1e-3, ema_decay=0.99)
 
@@ -156,28 +189,32 @@ class ActionConfig:
     # flow units: 1 unit = min(H, W) / (2 · flow_gain) pixels (heads, losses and the diffusion sample use it)
     flow_gain: float = 10.0
     # loss weights
-    direction_weight: float = 1.0  # 1 - cos(d_pred, d_gt) over steps that move more than direction_min_px
-    scale_weight: float = 1.0  # L1 on per-step scales
-    ade_weight: float = 1.0  # mean L2 error of the cumulatively rebuilt flow
-    coord_weight: float = 1.0  # abs variant: L1 on the absolute coordinates
+    # 1 - cos(d_pred, d_gt) over steps that move more than direction_min_px
+    direction_weight: float = _loss(1.0)
+    scale_weight: float = _loss(1.0)  # L1 on per-step scales
+    ade_weight: float = _loss(1.0)  # mean L2 error of the cumulatively rebuilt flow
+    coord_weight: float = _loss(1.0)  # abs variant: L1 on the absolute coordinates
     # relative weight of moving (point, step) pairs in the flow terms (1 = plain means); tiny runs see few
     # moving points per batch and otherwise learn to predict "static" first
-    moving_weight: float = 10.0
-    kl_weight: float = 1e-3
-    free_bits: float = 0.0  # nats per latent dimension below which KL is not penalised (0 = off)
-    aux_image_weight: float = 1.0  # reconstruct history patches from the decoder's image tokens
-    aux_flow_weight: float = 1.0  # reconstruct absolute flow coordinates from the decoder's query tokens
-    direction_min_px: float = 0.1  # steps shorter than this have no direction target
+    moving_weight: float = _loss(10.0)
+    kl_weight: float = _loss(1e-3)
+    free_bits: float = _loss(0.0)  # nats per latent dimension below which KL is not penalised (0 = off)
+    aux_image_weight: float = _loss(1.0)  # reconstruct history patches from the decoder's image tokens
+    # reconstruct absolute flow coordinates from the decoder's query tokens
+    aux_flow_weight: float = _loss(1.0)
+    direction_min_px: float = _loss(0.1)  # steps shorter than this have no direction target
     # diffusion variant
     diffusion_train_steps: int = 100
-    diffusion_inference_steps: int = 10
-    diffusion_scheduler: str = "ddim"  # ddim | ddpm (inference)
+    diffusion_inference_steps: int = _eval(10)
+    diffusion_scheduler: str = _eval("ddim")  # ddim | ddpm (inference)
     diffusion_beta_schedule: str = "squaredcos_cap_v2"
+    # a (point, step) is "moving" when its true step length is >= this (moving_weight and the metrics)
+    moving_threshold_px: float = _loss(1.0)
     # evaluation
-    moving_threshold_px: float = 1.0  # a (point, step) is "moving" when its true step length is >= this
-    val_batches: int = 4  # held-out batches per validation
-    eval_samples: int = 4  # N of the best-of-N metrics
-    scale_init_units: float = 0.02  # per-step scale the CVAE head starts at (flow units; ~0.06 px at 64 px)
+    val_batches: int = _eval(4)  # held-out batches per validation
+    eval_samples: int = _eval(4)  # N of the best-of-N metrics
+    # per-step scale the CVAE head starts at (flow units; ~0.06 px at 64 px)
+    scale_init_units: float = _run(0.02)
     # EMA 0.99: at a few hundred steps, 0.999 would still be mostly the initial weights
     # lr 1e-3: measured on synthetic clips, 300 steps reach moving ADE 3.4 px vs 5.2 px at 3e-4 (static 6.0)
     train: TrainConfig = _train(steps=400, batch_size=16, lr=1e-3, ema_decay=0.99)
@@ -212,18 +249,17 @@ class DynamicsConfig:
     num_train_timesteps: int = 1000
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: str = "v_prediction"  # epsilon | v_prediction | sample
-    sampler: str = (
-        "ddim"  # ddim | dpmsolver | ddpm (ancestral; with learn_sigma it samples the learned variance)
-    )
-    num_inference_steps: int = 10
-    timestep_spacing: str = "trailing"
-    cond_drop_prob: float = 0.1  # drop flow + language together (classifier-free guidance); 0 = off
-    guidance_scale: float = 1.0  # 1 = no guidance
+    # ddim | dpmsolver | ddpm (ancestral; with learn_sigma it samples the learned variance)
+    sampler: str = _eval("ddim")
+    num_inference_steps: int = _eval(10)
+    timestep_spacing: str = _eval("trailing")
+    cond_drop_prob: float = _loss(0.1)  # drop flow + language together (classifier-free guidance); 0 = off
+    guidance_scale: float = _eval(1.0)  # 1 = no guidance
     # data / evaluation
-    autoencoder_ckpt: str | None = None  # default: <run_dir>/../autoencoder/ckpt (trained if missing)
-    cache_latents: bool = True  # encode every store frame once (CPU); False: encode each batch
-    eval_clips: int = 16  # held-out clips of the eval
-    eval_batch: int = 8
+    autoencoder_ckpt: str | None = _run(None)  # default: <run_dir>/../autoencoder/ckpt (trained if missing)
+    cache_latents: bool = _run(True)  # encode every store frame once (CPU); False: encode each batch
+    eval_clips: int = _eval(16)  # held-out clips of the eval
+    eval_batch: int = _eval(8)
     train: TrainConfig = _train(steps=400, batch_size=8, lr=3e-4, ema_decay=0.99)
 
 
@@ -242,7 +278,7 @@ class ValueConfig:
     clip_length: int = 4  # frames per LIV state (the clip ending at step t); 1 = original frame-level LIV
     gamma: float = 0.98
     view: int = 0  # camera view the value looks at (0 = agentview)
-    in_key: list[str] = field(default_factory=lambda: ["pred_future", "pixels"])  # frames B×T×V×3×H×W
+    in_key: list[str] = _eval(factory=lambda: ["pred_future", "pixels"])  # frames B×T×V×3×H×W
     # image encoder psi_I: conv | vit | a name registered with flip_rl.modules.value.register_image_encoder
     encoder: str = "conv"
     conv_channels: list[int] = field(default_factory=lambda: [32, 64, 64, 128])  # one stride-2 stage each
@@ -256,35 +292,36 @@ class ValueConfig:
     pool_heads: int = 4
     embed_dim: int = 64  # width of the shared LIV latent (image and language)
     language_hidden: int = 256  # psi_L MLP hidden width
-    pretrained_path: str | None = None  # local .safetensors / .pt state dict for the image encoder
-    pretrained_prefix: str = ""  # keep only keys with this prefix (stripped) from the pretrained file
+    pretrained_path: str | None = _run(None)  # local .safetensors / .pt state dict for the image encoder
+    pretrained_prefix: str = _run("")  # keep only keys with this prefix (stripped) from the pretrained file
     freeze_encoder: bool = False  # train only pooling, projections and psi_L
     # LIV loss (LIV's visionweight / langweight / clipweight; the official FLIP code trains with 1 / 0 / 1)
-    image_weight: float = 1.0  # VIP term with the goal *image* state as goal
+    image_weight: float = _loss(1.0)  # VIP term with the goal *image* state as goal
     # VIP term with the language latent as goal (LIV's "langweight"); 0 = off, as the official FLIP code;
     # ours at 1 until a measurement says whether it helps
-    language_weight: float = 1.0
+    language_weight: float = _loss(1.0)
     # InfoNCE goal image <-> its language, other tasks' languages as negatives, symmetric; 0 = off. LIV's
     # "clipweight" term; ours: over the batch's distinct instructions and at nce_temperature (LIV: raw
     # cosines, temperature 1, every sample its own class)
-    nce_weight: float = 1.0
-    nce_temperature: float = 0.1  # ours: softmax temperature of the InfoNCE logits (cosines)
+    nce_weight: float = _loss(1.0)
+    nce_temperature: float = _loss(0.1)  # ours: softmax temperature of the InfoNCE logits (cosines)
     # sub-trajectory sampling. pairing of the adjacent states (s_i, s_i+1):
     #   next_segment: s_i+1 is the clip right after s_i's (clip_length frames on, no shared frame), as the
     #     paper's clip-level LIV;
     #   one_step: s_i+1 is the clip step_stride frames on (overlapping clips); the ablation (with
     #     random_start=false, how the checkpoints without a pairing field were trained)
-    pairing: str = "next_segment"
+    pairing: str = _loss("next_segment")
     # True: the sub-trajectory start is uniform up to s_i (the paper's / official FLIP sampler); False: the
     # episode's first state (LIV on robot demos)
-    random_start: bool = True
-    step_stride: int = 1  # one_step only: frames between s_i and s_i+1
-    aug_shift: int = 4  # random shift augmentation in pixels, the same for a whole sub-trajectory (0 = off)
-    cache_episodes: int = 256  # episodes whose pixels the sampler keeps in memory
+    random_start: bool = _loss(True)
+    step_stride: int = _loss(1)  # one_step only: frames between s_i and s_i+1
+    # random shift augmentation in pixels, the same for a whole sub-trajectory (0 = off)
+    aug_shift: int = _loss(4)
+    cache_episodes: int = _run(256)  # episodes whose pixels the sampler keeps in memory
     # evaluation
-    eval_batch: int = 64  # states scored per forward pass when drawing value curves
-    val_batches: int = 4  # held-out loss batches per validation
-    max_plot_episodes: int = 6
+    eval_batch: int = _eval(64)  # states scored per forward pass when drawing value curves
+    val_batches: int = _eval(4)  # held-out loss batches per validation
+    max_plot_episodes: int = _eval(6)
     # EMA 0.99: with a few hundred steps, 0.999 would leave the averaged weights close to initialisation
     train: TrainConfig = _train(steps=300, batch_size=16, lr=3e-4, ema_decay=0.99)
 
@@ -295,7 +332,7 @@ class PolicyConfig:
 
     variant: str = "fv"  # dp (no plan) | f (flow plan) | v (video plan) | fv (both)
     action_horizon: int = 16  # Ta, actions per predicted chunk
-    n_action_steps: int = 8  # actions executed before replanning
+    n_action_steps: int = _eval(8)  # actions executed before replanning
     hidden: int = 96  # width of every token
     heads: int = 4
     depth: int = 3  # AdaLN-Zero denoiser blocks over the action chunk (cross-attend to the context)
@@ -316,26 +353,61 @@ class PolicyConfig:
     use_flow_visibility: bool = False  # planner flows carry no visibility: off keeps train = act inputs
     use_proprio: bool = True
     normalize_proprio: bool = True  # proprio → [-1, 1] by the training rows' per-dimension min/max
-    random_shift: int = 4  # training augmentation: shift history images by up to this many pixels
+    random_shift: int = _loss(4)  # training augmentation: shift history images by up to this many pixels
     train_timesteps: int = 100  # DDPM steps of the training noise schedule
     beta_schedule: str = "squaredcos_cap_v2"
     prediction_type: str = "sample"  # sample | epsilon | v_prediction (sample learns far faster when tiny)
-    inference_steps: int = 8  # DDIM steps at acting time
+    inference_steps: int = _eval(8)  # DDIM steps at acting time
     # acting: the last action dimension (the gripper) snaps to the nearest of these levels. robosuite's
     # gripper moves its fingers by the command's sign (-1 opens, +1 closes, 0 holds), so a denoised 0.02
     # would close it where the demos held it; [] keeps the command continuous
-    gripper_levels: list[float] = field(default_factory=lambda: [-1.0, 0.0, 1.0])
-    timestep_spacing: str = "trailing"  # DDIM spacing; trailing starts from pure noise even with 1 step
+    gripper_levels: list[float] = _eval(factory=lambda: [-1.0, 0.0, 1.0])
+    # DDIM spacing; trailing starts from pure noise even with 1 step
+    timestep_spacing: str = _eval("trailing")
     flow_key: list[str] = field(default_factory=lambda: ["flow", "points"])  # ("plan","flow") when acting
     flow_visible_key: list[str] = field(default_factory=lambda: ["flow", "visible"])
     video_key: list[str] = field(default_factory=lambda: ["future", "pixels"])  # ("plan","video") when acting
-    eval_batches: int = 4  # held-out batches of the offline action-MSE evaluation
-    eval_steps_sweep: list[int] = field(default_factory=lambda: [1, 2, 4, 8, 16])  # DDIM steps compared
+    eval_batches: int = _eval(4)  # held-out batches of the offline action-MSE evaluation
+    eval_steps_sweep: list[int] = _eval(factory=lambda: [1, 2, 4, 8, 16])  # DDIM steps compared
     # CPU threads while acting (0: torch's default); 1 keeps OpenMP from oversubscribing the cores the
     # simulator runs on (figures in docs/design.md)
-    acting_threads: int = 1
+    acting_threads: int = _eval(1)
     # EMA 0.99: with 0.999 a 400-step run's average would still weigh its random init by 0.999^400 ≈ 0.67
     train: TrainConfig = _train(steps=400, batch_size=16, lr=3e-4, ema_decay=0.99)
+
+
+# The module config of each FlipConfig section whose fields carry lifetimes (a checkpoint's config record
+# keeps a module's section under the same name: {"action": {...}, "shapes": {...}}).
+MODULE_CONFIGS: dict[str, type] = {
+    "autoencoder": AutoencoderConfig,
+    "action": ActionConfig,
+    "dynamics": DynamicsConfig,
+    "value": ValueConfig,
+    "policy": PolicyConfig,
+}
+
+
+def lifetime(cls: type, name: str) -> str:
+    """The lifetime (one of :data:`LIFETIMES`) of field ``name`` of module config class ``cls``."""
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    if name not in fields:
+        raise ConfigError(f"{cls.__name__} has no field {name!r}")
+    return fields[name].metadata.get("lifetime", "net")
+
+
+def lifetime_fields(cls: type, which: str) -> tuple[str, ...]:
+    """The fields of ``cls`` of lifetime ``which`` (``"net"``, ``"loss"``, ``"train"`` or ``"eval"``), in
+    declaration order."""
+    if which not in LIFETIMES:
+        raise ConfigError(f"unknown lifetime {which!r}; expected one of {LIFETIMES}")
+    return tuple(f.name for f in dataclasses.fields(cls) if lifetime(cls, f.name) == which)
+
+
+def section(cfg: Any, which: str) -> dict[str, Any]:
+    """The fields of module config ``cfg`` of lifetime ``which``, as a plain dict:
+    ``section(cfg.action, "net")`` is what a resume compares."""
+    names = set(lifetime_fields(type(cfg), which))
+    return {k: v for k, v in dataclasses.asdict(cfg).items() if k in names}
 
 
 @dataclass

@@ -45,7 +45,7 @@ from tensordict.nn import TensorDictModuleBase
 from torch import nn
 
 from flip_rl.checkpoint import CheckpointError
-from flip_rl.config import PolicyConfig, config_from_dict
+from flip_rl.config import PolicyConfig, config_from_dict, lifetime_fields
 from flip_rl.data.schema import (
     ACTION,
     ACTION_DIM,
@@ -438,16 +438,10 @@ def make_schedulers(cfg: PolicyConfig) -> tuple[DDPMScheduler, DDIMScheduler]:
     return ddpm, ddim
 
 
-# PolicyConfig fields that do not change the network: free to differ between training and use.
-RUNTIME_FIELDS = (
-    "train",
-    "n_action_steps",
-    "inference_steps",
-    "gripper_levels",
-    "eval_batches",
-    "eval_steps_sweep",
-    "acting_threads",
-)
+# PolicyConfig fields that do not change the network: free to differ between training and use. Every
+# field whose lifetime (flip_rl.config) is not "net": train, loss (random_shift) and eval (inference_steps,
+# gripper_levels, timestep_spacing, ...).
+RUNTIME_FIELDS = ("train", *lifetime_fields(PolicyConfig, "loss"), *lifetime_fields(PolicyConfig, "eval"))
 
 # network fields added after checkpoints were first written, with the value those checkpoints were built
 # with: an older checkpoint rebuilds the network it holds, whatever today's defaults are

@@ -33,9 +33,10 @@ from torch import nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm.auto import tqdm
 
-from flip_rl.checkpoint import CheckpointManager
+from flip_rl.checkpoint import CheckpointError, CheckpointManager, config_mismatches, read_meta
 from flip_rl.config import TrainConfig
 from flip_rl.errors import InputError
+from flip_rl.modules.pretrained import net_record
 from flip_rl.trainers.distributed import barrier, init_distributed
 
 
@@ -179,6 +180,7 @@ class Trainer:
             self.run_dir / "ckpt", config=dict(config or {}), keep=cfg.keep_checkpoints
         )
         self.step = 0
+        self.resume_changes: list[str] = []  # loss / train / eval settings that differ from the resumed ones
         self.logger = None
         if cfg.logger and self.rank == 0:
             from torchrl.record.loggers import get_logger
@@ -217,12 +219,30 @@ class Trainer:
         return path
 
     def resume(self) -> bool:
-        """Load the latest checkpoint in ``run_dir/ckpt`` if any; returns whether one was loaded."""
+        """Load the latest checkpoint in ``run_dir/ckpt`` if any; returns whether one was loaded.
+
+        The checkpoint's config record must match ``config`` in its ``net`` fields (:func:`net_record`): a
+        changed width is a :class:`CheckpointError` naming the field. Changed ``loss`` / ``train`` / ``eval``
+        settings are allowed; they are listed in :attr:`resume_changes` (and the summary's
+        ``resume_changes``), and the checkpoints written from here on record the new values."""
         if self.rank == 0:
             self.ckpt.clean_incomplete()
-        if self.ckpt.latest() is None:
+        latest = self.ckpt.latest()
+        if latest is None:
             return False
-        meta = self.ckpt.load(self._objects(), self._optimizers(), map_location=self.device)
+        saved = read_meta(latest).get("config", {})
+        diffs = config_mismatches(net_record(saved), net_record(self.ckpt.config))
+        if diffs:
+            raise CheckpointError(
+                f"{latest}: checkpoint was written for another configuration (a resume may change only "
+                "loss, train and eval settings):\n  " + "\n  ".join(diffs)
+            )
+        self.resume_changes = config_mismatches(saved, self.ckpt.config)
+        if self.resume_changes and self.progress:
+            print(f"[{self.name}] resuming {latest} with changed settings: " + "; ".join(self.resume_changes))
+        meta = self.ckpt.load(
+            self._objects(), self._optimizers(), path=latest, check_config=False, map_location=self.device
+        )
         self.step = int(meta["step"])
         # checkpoints written before the count was saved: the EMA had one update per step
         n_averaged = int(meta.get("extra", {}).get("ema_n_averaged", self.step))
@@ -331,6 +351,7 @@ class Trainer:
             "last_loss": history[-1]["loss"] if history else None,
             "history": history,
             "val": val,
+            "resume_changes": list(self.resume_changes),
             "config": dataclasses.asdict(self.cfg),
         }
 

@@ -18,7 +18,6 @@ from typing import Any
 
 import torch
 
-from flip_rl.checkpoint import CheckpointError, read_meta
 from flip_rl.config import DataConfig, ValueConfig
 from flip_rl.data.spec import DataSpec
 from flip_rl.data.store import open_store
@@ -48,30 +47,13 @@ def value_config(cfg: Any) -> ValueConfig:
     return vcfg
 
 
-# ValueConfig fields added after checkpoints were first written, with the value those checkpoints were
-# trained with: resuming such a run with these values leaves the field out of the compared config
-LEGACY_SAMPLING_FIELDS = {"pairing": "one_step"}
-
-
 def architecture_config(vcfg: ValueConfig, image_size: int, embedding_dim: int) -> dict[str, Any]:
-    """What a checkpoint needs to rebuild the module (the ValueConfig less its training settings)."""
+    """What a checkpoint needs to rebuild the module (the ValueConfig less its training settings). A resume
+    compares its ``net`` fields only: the sampling fields (``pairing``, ``random_start``, ...; lifetime
+    ``loss``) may change, and a checkpoint written before one of them existed resumes."""
     value = dataclasses.asdict(vcfg)
     value.pop("train")
     return {"value": value, "image_size": image_size, "embedding_dim": embedding_dim}
-
-
-def resume_config(config: dict[str, Any], ckpt_dir: str | Path) -> dict[str, Any]:
-    """``config`` less the :data:`LEGACY_SAMPLING_FIELDS` that the latest checkpoint in ``ckpt_dir`` lacks
-    and that ``config`` holds at their legacy value (the run resumes as it was trained)."""
-    ckpt_dir = Path(ckpt_dir)
-    if not (ckpt_dir / "latest").exists():
-        return config
-    try:
-        saved = read_meta(ckpt_dir).get("config", {}).get("value", {})
-    except CheckpointError:
-        return config  # the trainer's own load names the damage
-    legacy = {k for k, v in LEGACY_SAMPLING_FIELDS.items() if k not in saved and config["value"].get(k) == v}
-    return {**config, "value": {k: v for k, v in config["value"].items() if k not in legacy}}
 
 
 def _device(cfg: Any, vcfg: ValueConfig) -> str:
@@ -175,7 +157,7 @@ def train(cfg: Any, store: Any, run_dir: str | Path) -> dict[str, Any]:
         train_samples.sample,
         tcfg,
         run_dir,
-        config=resume_config(architecture_config(vcfg, image_size, embedding_dim), Path(run_dir) / "ckpt"),
+        config=architecture_config(vcfg, image_size, embedding_dim),
         validate=validate,
     )
     result = trainer.train()

@@ -11,8 +11,8 @@ from flip_rl.config import load_config
 from flip_rl.data.toy_episodes import make_toy_store
 from flip_rl.data.value_samples import view_pixels
 from flip_rl.errors import InputError
-from flip_rl.trainers.checkpoint import CheckpointError
-from flip_rl.trainers.value import evaluate, load_value_module, resume_config, train
+from flip_rl.trainers.checkpoint import CheckpointError, read_meta
+from flip_rl.trainers.value import evaluate, load_value_module, train
 
 SMALL = [
     "value.conv_channels=[8,16,16]",
@@ -106,7 +106,7 @@ def test_training_resumes_from_the_latest_checkpoint(store, tmp_path):
     assert again["steps"] == 5 and again["steps_this_run"] == 2
 
 
-def test_a_run_from_before_pairing_resumes_with_the_one_step_ablation(store, tmp_path):
+def test_a_run_from_before_pairing_resumes_and_records_the_sampling_it_continues_with(store, tmp_path):
     small = SMALL + ["value.clip_length=2", "value.train.batch_size=4"]
     legacy = ["value.pairing=one_step", "value.random_start=false"]
     train(load_config("tiny", small + legacy + ["value.train.steps=2"]), store, tmp_path)
@@ -115,23 +115,14 @@ def test_a_run_from_before_pairing_resumes_with_the_one_step_ablation(store, tmp
     meta = json.loads(meta_file.read_text())
     del meta["config"]["value"]["pairing"]  # as a checkpoint written before the field existed
     meta_file.write_text(json.dumps(meta))
-    with pytest.raises(CheckpointError, match="value.pairing: checkpoint has '<missing>'"):
-        train(load_config("tiny", small + ["value.train.steps=3"]), store, tmp_path)  # today's defaults
-    again = train(load_config("tiny", small + legacy + ["value.train.steps=3"]), store, tmp_path)
-    assert again["steps"] == 3 and again["steps_this_run"] == 1
     assert load_value_module(tmp_path).clip_length == 2  # the saved config without the field still loads
-
-
-def test_resume_config_leaves_out_only_legacy_fields_at_their_legacy_value(tmp_path):
-    step = tmp_path / "step_00000001"
-    step.mkdir()
-    (step / "meta.json").write_text(json.dumps({"config": {"value": {"clip_length": 4}}}))
-    (tmp_path / "latest").write_text(step.name)
-    config = {"value": {"clip_length": 4, "pairing": "one_step", "new_field": 1}, "image_size": 32}
-    assert resume_config(config, tmp_path) == {"value": {"clip_length": 4, "new_field": 1}, "image_size": 32}
-    today = {"value": {"clip_length": 4, "pairing": "next_segment"}}
-    assert resume_config(today, tmp_path) == today  # the mismatch is named on load
-    assert resume_config(config, tmp_path / "none") == config  # nothing to resume
+    # pairing / random_start are loss settings: a resume with today's defaults continues and records them
+    again = train(load_config("tiny", small + ["value.train.steps=3"]), store, tmp_path)
+    assert again["steps"] == 3 and again["steps_this_run"] == 1
+    assert any(c.startswith("value.pairing: checkpoint has '<missing>'") for c in again["resume_changes"])
+    assert read_meta(ckpt)["config"]["value"]["pairing"] == "next_segment"
+    with pytest.raises(CheckpointError, match="value.clip_length: checkpoint has 2, expected 3"):
+        train(load_config("tiny", small + ["value.clip_length=3", "value.train.steps=4"]), store, tmp_path)
 
 
 def test_bad_paths_are_clear_errors(tmp_path):
