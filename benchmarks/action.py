@@ -97,7 +97,7 @@ def main(argv: list[str] | None = None) -> int:
     note = ""
     store_path = Path(args.store)
     if args.synthetic or not wait_for_store(store_path, args.wait_until):
-        from flip_rl.data.store import write_synthetic_store
+        from flip_rl.testing.stores import write_synthetic_store
 
         if not args.synthetic:
             note = f"**{store_path}/READY was not there: this ran on a synthetic store instead.** "

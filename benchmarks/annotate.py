@@ -32,8 +32,9 @@ from flip_rl.annotate.opencv_tracker import OpenCVTracker
 from flip_rl.annotate.sim_tracker import SimTracker, track_scene
 from flip_rl.config import AnnotateConfig
 from flip_rl.data.schema import FLOW_POINTS, FLOW_VISIBLE, SIM_STATE
-from flip_rl.data.store import ClipStore, _row_spec, write_synthetic_store
+from flip_rl.data.store import ClipStore, _row_spec
 from flip_rl.io import write_text_atomic
+from flip_rl.testing.stores import write_synthetic_store
 
 TINY = {"image_size": 64, "views": 2, "grid": 8, "horizon": 8, "history": 2}
 PAPER = {"image_size": 128, "views": 2, "grid": 23, "horizon": 16, "history": 16}

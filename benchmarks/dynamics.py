@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     store_path = Path(args.store)
     synthetic = args.synthetic or not wait_for_store(store_path, args.wait_until)
     if synthetic:
-        from flip_rl.data.store import write_synthetic_store
+        from flip_rl.testing.stores import write_synthetic_store
 
         print(f"[bench] {store_path}/READY not there: using write_synthetic_store", flush=True)
         store = write_synthetic_store(

@@ -26,9 +26,9 @@ from tensordict import TensorDictBase
 
 from flip_rl.config import load_config
 from flip_rl.data.schema import FUTURE_PIXELS, HISTORY_PIXELS
-from flip_rl.data.store import write_synthetic_store
 from flip_rl.modules.autoencoder import LatentAutoencoder
 from flip_rl.objectives.dynamics import DynamicsLoss
+from flip_rl.testing.stores import write_synthetic_store
 from flip_rl.trainers import dynamics as dyn_trainer
 
 

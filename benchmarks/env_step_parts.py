@@ -90,7 +90,7 @@ def make_policy(kind: str, env: Any, cfg: Any) -> Callable:
             return td
 
         return act
-    from flip_rl.collectors.agent import random_dp_agent
+    from flip_rl.testing.agents import random_dp_agent
 
     return random_dp_agent(cfg)
 

@@ -39,10 +39,10 @@ def main(argv: list[str] | None = None) -> int:
     command = sys.argv[1:] if argv is None else list(argv)
     args = p.parse_args(command)
     torch.set_num_threads(1)
-    from flip_rl.collectors.agent import random_dp_agent
     from flip_rl.collectors.closed_loop import evaluate_closed_loop, make_agent
     from flip_rl.collectors.evaluation import world_model_dir_of
     from flip_rl.config import load_config
+    from flip_rl.testing.agents import random_dp_agent
 
     cfg = load_config(args.preset)
     cfg.eval.video = False

@@ -44,7 +44,7 @@ import torch  # noqa: E402
 
 from flip_rl.config import FlipConfig, load_config  # noqa: E402
 from flip_rl.data.schema import HISTORY_PIXELS, LANGUAGE_EMBEDDING  # noqa: E402
-from flip_rl.data.store import write_synthetic_store  # noqa: E402
+from flip_rl.testing.stores import write_synthetic_store  # noqa: E402
 from flip_rl.trainers.trainer import Trainer  # noqa: E402
 
 MODULES = ("autoencoder", "action", "dynamics", "value", "policy")

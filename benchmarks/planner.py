@@ -35,12 +35,14 @@ import torch
 from torch.utils.flop_counter import FlopCounterMode
 
 from flip_rl.config import FlipConfig, load_config
-from flip_rl.data.schema import HISTORY_PIXELS, LANGUAGE_EMBEDDING, make_synthetic_sample
+from flip_rl.data.schema import HISTORY_PIXELS, LANGUAGE_EMBEDDING
 from flip_rl.planners.beam_search import PLAN_VIDEOS, BeamSearchPlanner
-from flip_rl.planners.factory import WorldShapes, load_world_model, make_world_model_env, random_world_model
+from flip_rl.planners.factory import WorldShapes, load_world_model, make_world_model_env
 from flip_rl.planners.loop_planner import LoopBeamSearchPlanner
 from flip_rl.planners.world_model import FlipWorldModel, generators_from_seeds
 from flip_rl.planners.world_model_env import QUERY_POINTS, FlipWorldModelEnv
+from flip_rl.testing.samples import make_synthetic_sample
+from flip_rl.testing.world_models import random_world_model
 
 MODULES = ("action", "dynamics", "value")
 COLUMNS = (

@@ -45,7 +45,7 @@ def main(argv: list[str] | None = None) -> int:
     store = args.store
     overrides = list(args.overrides)
     if args.synthetic:
-        from flip_rl.data.store import write_synthetic_store
+        from flip_rl.testing.stores import write_synthetic_store
 
         store = str(Path(args.run_dir) / "synthetic_store")
         if not Path(store, "store.json").exists():

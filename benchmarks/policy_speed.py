@@ -19,9 +19,9 @@ import time
 import torch
 
 from flip_rl.config import PolicyConfig
-from flip_rl.data.schema import make_synthetic_sample
 from flip_rl.modules.policy import PlanConditionedDiffusionPolicy, PolicyDims
 from flip_rl.objectives.policy import PolicyDiffusionLoss
+from flip_rl.testing.samples import make_synthetic_sample
 
 SETTINGS = {
     "patch 2x2 tokens (before)": dict(image_encoder="patch", global_condition=False),

@@ -18,7 +18,8 @@ from pathlib import Path
 
 import torch
 
-from flip_rl.data.store import ClipStore, write_synthetic_store
+from flip_rl.data.store import ClipStore
+from flip_rl.testing.stores import write_synthetic_store
 
 
 def _timed(fn, repeats: int) -> tuple[float, float]:

@@ -110,7 +110,7 @@ def main(argv: list[str] | None = None) -> int:
     run_dir = Path(args.run_dir)
 
     if args.synthetic:
-        from flip_rl.data.store import write_synthetic_store
+        from flip_rl.testing.stores import write_synthetic_store
 
         store_path = run_dir / "synthetic_store"
         if not store_path.exists():

@@ -12,19 +12,15 @@ import torch
 import torch.nn.functional as F
 
 from flip_rl.config import FlipConfig, PolicyConfig
-from flip_rl.data.schema import (
-    FLOW_POINTS,
-    FUTURE_PIXELS,
-    HISTORY_PIXELS,
-    LANGUAGE_EMBEDDING,
-    make_synthetic_sample,
-)
+from flip_rl.data.schema import FLOW_POINTS, FUTURE_PIXELS, HISTORY_PIXELS, LANGUAGE_EMBEDDING
 from flip_rl.errors import InputError
 from flip_rl.modules.action import ActionShapes
 from flip_rl.modules.checks import check_finite, check_last_dim, check_pixels
 from flip_rl.modules.dynamics import PRED_FUTURE_PIXELS
 from flip_rl.modules.policy import PlanConditionedDiffusionPolicy, PolicyDims
-from flip_rl.planners.factory import WorldShapes, random_world_model
+from flip_rl.planners.factory import WorldShapes
+from flip_rl.testing.samples import make_synthetic_sample
+from flip_rl.testing.world_models import random_world_model
 from flip_rl.trainers import action as action_trainer
 from flip_rl.trainers import autoencoder as ae_trainer
 from flip_rl.trainers import dynamics as dyn_trainer

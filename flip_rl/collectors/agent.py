@@ -311,28 +311,3 @@ class ActingAgent(TensorDictModuleBase):
             self.plan_log.append(entry)
         self.last_plan = model_td
         return planning, control
-
-
-def random_dp_agent(cfg: Any, embedding_dim: int = 384, seed: int = 0) -> ActingAgent:
-    """An untrained ``dp`` agent of ``cfg.policy`` (random weights, zero language embedding), for timing the
-    acting path without a checkpoint; shapes from ``cfg`` (``data.history``, ``env.views`` / ``image_size``)."""
-    import dataclasses
-
-    from flip_rl.envs.observations import PROPRIO_DIM
-    from flip_rl.modules.policy import PolicyDims
-
-    pcfg = dataclasses.replace(cfg.policy, variant="dp")
-    dims = PolicyDims(
-        history=cfg.data.history,
-        views=len(cfg.env.views),
-        image_size=cfg.env.image_size,
-        proprio_dim=PROPRIO_DIM,
-        embedding_dim=embedding_dim,
-        plan_horizon=cfg.annotate.horizon,
-        num_points=cfg.annotate.grid**2,
-    )
-    torch.manual_seed(seed)
-    policy = PlanConditionedDiffusionPolicy(pcfg, dims).eval()
-    return ActingAgent(
-        policy, None, n_action_steps=pcfg.n_action_steps, language_embedding=torch.zeros(embedding_dim)
-    )

@@ -1,14 +1,14 @@
 """data: the annotated-clip schema, the clip store / replay-buffer factory, HDF5 import/export, language encoders.
 
-``ClipStore``, ``make_clip_buffer`` and ``write_synthetic_store`` are re-exported lazily (importing the schema
-alone does not import TorchRL).
+``ClipStore`` and ``make_clip_buffer`` are re-exported lazily (importing the schema alone does not import
+TorchRL). The synthetic stores of tests and benchmarks live in :mod:`flip_rl.testing`, not here.
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-_LAZY = {"ClipStore", "make_clip_buffer", "write_synthetic_store"}
+_LAZY = {"ClipStore", "make_clip_buffer"}
 
 
 def __getattr__(name: str) -> Any:

@@ -1,4 +1,5 @@
-"""Factories: the world model from trained checkpoints (or small random real modules), and its env.
+"""Factories: the world model from trained checkpoints, and its env (random modules for tests and benchmarks:
+:func:`flip_rl.testing.world_models.random_world_model`).
 
 shapes = WorldShapes.from_spec(DataSpec.from_store(store, history=cfg.data.history))
 wm = load_world_model("runs/tiny", cfg.planner)          # <dir>/action, <dir>/dynamics, <dir>/value
@@ -17,13 +18,12 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 
-from flip_rl.config import FlipConfig, PlannerConfig
+from flip_rl.config import PlannerConfig
 from flip_rl.data.spec import DataSpec
 from flip_rl.errors import InputError
-from flip_rl.modules.action import ActionShapes, load_action_module, make_action_module
-from flip_rl.modules.autoencoder import LatentAutoencoder
-from flip_rl.modules.dynamics import build_dynamics_module, load_dynamics_module
-from flip_rl.modules.value import build_value_module, load_value_module
+from flip_rl.modules.action import load_action_module
+from flip_rl.modules.dynamics import load_dynamics_module
+from flip_rl.modules.value import load_value_module
 from flip_rl.planners.world_model import FlipWorldModel
 from flip_rl.planners.world_model_env import FlipWorldModelEnv
 
@@ -88,20 +88,6 @@ def bundle(action, dynamics, value, cfg: PlannerConfig) -> FlipWorldModel:
         amp_dtype=cfg.amp_dtype,
         compile=cfg.compile,
     )
-
-
-def random_world_model(shapes: WorldShapes, cfg: FlipConfig | None = None, seed: int = 0) -> FlipWorldModel:
-    """Real action / dynamics / value modules of the config's sizes, randomly initialised (benchmarks, tests)."""
-    cfg = cfg if cfg is not None else FlipConfig()
-    torch.manual_seed(seed)
-    action = make_action_module(
-        cfg.action,
-        ActionShapes(shapes.history, shapes.horizon, shapes.views, shapes.embedding_dim, shapes.image_size),
-    )
-    autoencoder = LatentAutoencoder(cfg.autoencoder, shapes.image_size)
-    dynamics = build_dynamics_module(cfg.dynamics, autoencoder, dataclasses.asdict(shapes))
-    value = build_value_module(cfg.value, shapes.image_size, shapes.embedding_dim)
-    return bundle(action.eval(), dynamics.eval(), value.eval(), cfg.planner)
 
 
 def make_world_model_env(

@@ -66,8 +66,9 @@ def test_killed_annotation_keeps_committed_episodes_and_resumes(tmp_path, moment
 def test_a_store_killed_while_growing_keeps_its_rows(tmp_path, monkeypatch):
     """In-process: the growth's commit (store.json rewrite) fails; the store still opens on its old rows."""
     from flip_rl.data import store as store_mod
+    from flip_rl.testing.stores import synthetic_episode, write_synthetic_store
 
-    store = store_mod.write_synthetic_store(tmp_path / "s", tasks=1, episodes_per_task=2, length=6)
+    store = write_synthetic_store(tmp_path / "s", tasks=1, episodes_per_task=2, length=6)
     before = [store.episode(e) for e in store.episode_ids()]
     real = store_mod.write_text_atomic
 
@@ -77,7 +78,7 @@ def test_a_store_killed_while_growing_keeps_its_rows(tmp_path, monkeypatch):
         real(path, text)
 
     monkeypatch.setattr(store_mod, "write_text_atomic", fail_on_growth)
-    rows = store_mod.synthetic_episode(200, image_size=32, grid=4, horizon=4)  # more than the capacity
+    rows = synthetic_episode(200, image_size=32, grid=4, horizon=4)  # more than the capacity
     with pytest.raises(KeyboardInterrupt):
         store.add_episode(rows, language="synthetic task 0")
     monkeypatch.setattr(store_mod, "write_text_atomic", real)

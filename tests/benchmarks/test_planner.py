@@ -6,7 +6,7 @@ import importlib.util
 import json
 from pathlib import Path
 
-from flip_rl.data.store import write_synthetic_store
+from flip_rl.testing.stores import write_synthetic_store
 
 SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "planner.py"
 

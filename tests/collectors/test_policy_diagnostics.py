@@ -15,9 +15,9 @@ from flip_rl.data.schema import (
     LANGUAGE_EMBEDDING,
     STEP,
 )
-from flip_rl.data.store import write_synthetic_store
 from flip_rl.errors import InputError
 from flip_rl.modules.policy import PlanConditionedDiffusionPolicy, PolicyDims
+from flip_rl.testing.stores import write_synthetic_store
 
 torch.set_num_threads(1)
 

@@ -23,7 +23,8 @@ import torch
 
 from flip_rl.data import schema as S
 from flip_rl.data import store as store_mod
-from flip_rl.data.store import ClipStore, synthetic_episode
+from flip_rl.data.store import ClipStore
+from flip_rl.testing.stores import synthetic_episode
 
 
 def episode(name: str, i: int, length: int | None = None):

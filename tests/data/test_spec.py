@@ -9,8 +9,8 @@ import torch
 
 from flip_rl.data.schema import ACTION, FLOW_POINTS, HISTORY_PIXELS, HISTORY_PROPRIO, LANGUAGE_EMBEDDING
 from flip_rl.data.spec import DataSpec
-from flip_rl.data.store import write_synthetic_store
 from flip_rl.errors import InputError
+from flip_rl.testing.stores import write_synthetic_store
 
 torch.set_num_threads(1)
 

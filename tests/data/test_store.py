@@ -10,13 +10,8 @@ from torchrl.data.replay_buffers.samplers import SliceSampler
 
 from flip_rl.data import schema as S
 from flip_rl.data.language import HashingEncoder, make_language_encoder
-from flip_rl.data.store import (
-    ClipStore,
-    StoreError,
-    make_clip_buffer,
-    synthetic_episode,
-    write_synthetic_store,
-)
+from flip_rl.data.store import ClipStore, StoreError, make_clip_buffer
+from flip_rl.testing.stores import synthetic_episode, write_synthetic_store
 
 
 @pytest.fixture(scope="module")

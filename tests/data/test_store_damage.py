@@ -14,7 +14,8 @@ from annotate_fixture import ANNOTATE, DATA, demo_file
 from flip_rl.annotate.pipeline import annotate_hdf5
 from flip_rl.cli import main
 from flip_rl.data import schema as S
-from flip_rl.data.store import ClipStore, StoreDamagedError, StoreError, write_synthetic_store
+from flip_rl.data.store import ClipStore, StoreDamagedError, StoreError
+from flip_rl.testing.stores import write_synthetic_store
 
 PIXELS_FILE = Path("rows/obs/pixels.memmap")
 

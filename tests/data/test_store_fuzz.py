@@ -21,7 +21,8 @@ from hypothesis import HealthCheck, event, given, settings
 from hypothesis import strategies as st
 
 from flip_rl.data import schema as S
-from flip_rl.data.store import ClipStore, StoreDamagedError, StoreError, write_synthetic_store
+from flip_rl.data.store import ClipStore, StoreDamagedError, StoreError
+from flip_rl.testing.stores import write_synthetic_store
 
 KEYS = (S.PIXELS, S.PROPRIO, S.FLOW_POINTS, S.FLOW_VISIBLE, S.ACTION, S.ACTION_MASK, S.EPISODE, S.STEP)
 KEYS += (S.TASK_INDEX, S.DONE, S.SUCCESS, S.SIM_STATE)

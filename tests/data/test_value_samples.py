@@ -7,7 +7,6 @@ import pytest
 import torch
 
 from flip_rl.config import ValueConfig
-from flip_rl.data.toy_episodes import make_toy_store
 from flip_rl.data.value_samples import (
     GOAL,
     PAIR,
@@ -21,6 +20,7 @@ from flip_rl.data.value_samples import (
     shift_frames,
 )
 from flip_rl.errors import InputError
+from flip_rl.testing.toy_episodes import make_toy_store
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

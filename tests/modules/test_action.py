@@ -6,7 +6,7 @@ import pytest
 import torch
 
 from flip_rl.config import ActionConfig
-from flip_rl.data.schema import FLOW_POINTS, HISTORY_PIXELS, make_synthetic_sample
+from flip_rl.data.schema import FLOW_POINTS, HISTORY_PIXELS
 from flip_rl.errors import InputError
 from flip_rl.modules.action import (
     PRED_DIRECTION,
@@ -20,6 +20,7 @@ from flip_rl.modules.action import (
     scale_direction_from_points,
 )
 from flip_rl.modules.action_diffusion import flow_to_sample, sample_to_flow
+from flip_rl.testing.samples import make_synthetic_sample
 
 torch.set_num_threads(1)
 B, H, L, GRID, E, S = 3, 2, 4, 4, 16, 32

@@ -19,13 +19,13 @@ from flip_rl.data.schema import (
     PRED_FUTURE_PIXELS,
     QUERY_POINTS,
     STATE_VALUE,
-    make_synthetic_sample,
 )
 from flip_rl.errors import InputError
 from flip_rl.modules.action import ActionShapes, FlowCVAE, make_action_module
 from flip_rl.modules.autoencoder import LatentAutoencoder
 from flip_rl.modules.dynamics import FlowConditionedVideoDiT
 from flip_rl.modules.value import LIVValue
+from flip_rl.testing.samples import make_synthetic_sample
 
 from .test_dynamics import randomise
 

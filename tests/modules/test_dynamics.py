@@ -3,7 +3,7 @@ import torch
 from tensordict.nn import TensorDictModule
 
 from flip_rl.config import AutoencoderConfig, DynamicsConfig
-from flip_rl.data.schema import FLOW_POINTS, HISTORY_PIXELS, make_synthetic_sample
+from flip_rl.data.schema import FLOW_POINTS, HISTORY_PIXELS
 from flip_rl.errors import InputError
 from flip_rl.modules.autoencoder import LatentAutoencoder
 from flip_rl.modules.blocks import AdaLNZeroBlock
@@ -17,6 +17,7 @@ from flip_rl.modules.dynamics import (
     make_sampling_scheduler,
     unfold_views,
 )
+from flip_rl.testing.samples import make_synthetic_sample
 
 S, H, L, V, E = 32, 2, 4, 2, 16
 

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from flip_rl.config import PolicyConfig
-from flip_rl.data.schema import FLOW_POINTS, FUTURE_PIXELS, HISTORY_PIXELS, make_synthetic_sample
+from flip_rl.data.schema import FLOW_POINTS, FUTURE_PIXELS, HISTORY_PIXELS
 from flip_rl.errors import InputError
 from flip_rl.modules.policy import (
     VARIANTS,
@@ -15,6 +15,7 @@ from flip_rl.modules.policy import (
     snap_last_dim,
 )
 from flip_rl.objectives.policy import PolicyDiffusionLoss
+from flip_rl.testing.samples import make_synthetic_sample
 
 torch.set_num_threads(1)
 

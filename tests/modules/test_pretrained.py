@@ -12,7 +12,7 @@ import torch
 
 from flip_rl.checkpoint import WEIGHTS, CheckpointError, CheckpointManager
 from flip_rl.config import FlipConfig, PolicyConfig
-from flip_rl.data.schema import FUTURE_PIXELS, make_synthetic_sample
+from flip_rl.data.schema import FUTURE_PIXELS
 from flip_rl.modules.action import FlowCVAE, PretrainedActionModule, load_action_module
 from flip_rl.modules.action_diffusion import FlowDiffusion
 from flip_rl.modules.autoencoder import LatentAutoencoder, load_autoencoder
@@ -20,7 +20,9 @@ from flip_rl.modules.dynamics import PRED_FUTURE_PIXELS, FlowConditionedVideoDiT
 from flip_rl.modules.policy import PlanConditionedDiffusionPolicy, PolicyDims, load_policy
 from flip_rl.modules.pretrained import CONFIG, FORMAT, is_pretrained_dir
 from flip_rl.modules.value import STATE_VALUE, LIVValue, load_value_module
-from flip_rl.planners.factory import WorldShapes, load_world_model, random_world_model
+from flip_rl.planners.factory import WorldShapes, load_world_model
+from flip_rl.testing.samples import make_synthetic_sample
+from flip_rl.testing.world_models import random_world_model
 from flip_rl.trainers import action as action_trainer
 from flip_rl.trainers import autoencoder as ae_trainer
 from flip_rl.trainers import dynamics as dyn_trainer

@@ -7,7 +7,7 @@ import torch
 from tensordict import TensorDict
 
 from flip_rl.config import ActionConfig
-from flip_rl.data.schema import FLOW_POINTS, HISTORY_PIXELS, LANGUAGE_EMBEDDING, make_synthetic_sample
+from flip_rl.data.schema import FLOW_POINTS, HISTORY_PIXELS, LANGUAGE_EMBEDDING
 from flip_rl.errors import InputError
 from flip_rl.metrics.flow import flow_metrics
 from flip_rl.modules.action import PRED_POINTS, ActionShapes, make_action_module
@@ -19,6 +19,7 @@ from flip_rl.objectives.action import (
     make_action_loss,
     pair_weights,
 )
+from flip_rl.testing.samples import make_synthetic_sample
 
 torch.set_num_threads(1)
 

@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from flip_rl.config import AutoencoderConfig, DynamicsConfig
-from flip_rl.data.schema import FUTURE_PIXELS, make_synthetic_sample
+from flip_rl.data.schema import FUTURE_PIXELS
 from flip_rl.errors import InputError
 from flip_rl.metrics.video import psnr
 from flip_rl.modules.autoencoder import LatentAutoencoder
@@ -13,6 +13,7 @@ from flip_rl.modules.dynamics import (
     FlowConditionedVideoDiT,
 )
 from flip_rl.objectives.dynamics import DynamicsLoss, make_noise_scheduler
+from flip_rl.testing.samples import make_synthetic_sample
 
 S, H, L, E = 32, 2, 4, 16
 

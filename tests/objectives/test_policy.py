@@ -2,9 +2,10 @@ import pytest
 import torch
 
 from flip_rl.config import PolicyConfig
-from flip_rl.data.schema import ACTION, ACTION_MASK, make_synthetic_sample
+from flip_rl.data.schema import ACTION, ACTION_MASK
 from flip_rl.modules.policy import PlanConditionedDiffusionPolicy, PolicyDims
 from flip_rl.objectives.policy import PolicyDiffusionLoss
+from flip_rl.testing.samples import make_synthetic_sample
 
 torch.set_num_threads(1)
 

@@ -9,11 +9,11 @@ import torch
 import torch.nn.functional as F
 
 from flip_rl.config import ValueConfig
-from flip_rl.data.toy_episodes import make_toy_store
 from flip_rl.data.value_samples import LIVSubtrajectorySampler
 from flip_rl.errors import InputError
 from flip_rl.modules.value import LIVValue
 from flip_rl.objectives.value import LIVLoss, distinct_info_nce, log_mean_exp, vip_loss
+from flip_rl.testing.toy_episodes import make_toy_store
 
 pytestmark = pytest.mark.usefixtures("one_thread")
 

@@ -7,9 +7,10 @@ pytest.importorskip("flip_rl.modules.dynamics")
 pytest.importorskip("flip_rl.data.store")
 
 from flip_rl.cli import main  # noqa: E402
-from flip_rl.data.store import write_synthetic_store  # noqa: E402
-from flip_rl.planners.factory import WorldShapes, random_world_model  # noqa: E402
+from flip_rl.planners.factory import WorldShapes  # noqa: E402
 from flip_rl.planners.long_horizon import compare, evaluate_long_horizon, format_summary  # noqa: E402
+from flip_rl.testing.stores import write_synthetic_store  # noqa: E402
+from flip_rl.testing.world_models import random_world_model  # noqa: E402
 
 from .test_real_modules import tiny_config  # noqa: E402
 
@@ -46,7 +47,7 @@ def test_long_horizon_eval_writes_metrics_and_videos(store, tmp_path):
 
 
 def test_compare_is_perfect_on_the_real_video():
-    from flip_rl.planners.factory import random_world_model as rwm
+    from flip_rl.testing.world_models import random_world_model as rwm
 
     shapes = WorldShapes(history=2, views=1, image_size=16, horizon=3, num_points=4, embedding_dim=16)
     wm = rwm(shapes, tiny_config())

@@ -18,7 +18,6 @@ from flip_rl.data.schema import (
     PLAN_VIDEOS,
     PRED_FUTURE_LATENTS,
     PRED_FUTURE_PIXELS,
-    make_synthetic_sample,
 )
 from flip_rl.errors import InputError
 from flip_rl.modules.action import ActionShapes, FlowCVAE, make_action_module
@@ -28,7 +27,7 @@ from flip_rl.modules.dynamics import FlowConditionedVideoDiT
 from flip_rl.modules.value import LIVValue
 from flip_rl.planners import world_model
 from flip_rl.planners.beam_search import BeamSearchPlanner
-from flip_rl.planners.factory import WorldShapes, random_world_model
+from flip_rl.planners.factory import WorldShapes
 from flip_rl.planners.protocols import (
     ClipGenerator,
     ClipScorer,
@@ -41,6 +40,8 @@ from flip_rl.planners.protocols import (
 )
 from flip_rl.planners.world_model import FlipWorldModel, generators_from_seeds
 from flip_rl.planners.world_model_env import FlipWorldModelEnv
+from flip_rl.testing.samples import make_synthetic_sample
+from flip_rl.testing.world_models import random_world_model
 
 from .standins import StandInAction, StandInDynamics, StandInValue
 

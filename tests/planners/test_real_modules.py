@@ -12,18 +12,14 @@ from torchrl.envs.utils import check_env_specs  # noqa: E402
 from torchrl.modules.planners import CEMPlanner  # noqa: E402
 
 from flip_rl.config import FlipConfig  # noqa: E402
-from flip_rl.data.schema import (  # noqa: E402
-    FLOW_PRIOR,
-    HISTORY_PIXELS,
-    LANGUAGE_EMBEDDING,
-    QUERY_POINTS,
-    make_synthetic_sample,
-)
+from flip_rl.data.schema import FLOW_PRIOR, HISTORY_PIXELS, LANGUAGE_EMBEDDING, QUERY_POINTS  # noqa: E402
 from flip_rl.planners.beam_search import BeamSearchPlanner  # noqa: E402
-from flip_rl.planners.factory import WorldShapes, make_world_model_env, random_world_model  # noqa: E402
+from flip_rl.planners.factory import WorldShapes, make_world_model_env  # noqa: E402
 from flip_rl.planners.flow_action import FlowActionAdapter  # noqa: E402
 from flip_rl.planners.loop_planner import LoopBeamSearchPlanner  # noqa: E402
 from flip_rl.planners.rollout import autoregressive_rollout  # noqa: E402
+from flip_rl.testing.samples import make_synthetic_sample  # noqa: E402
+from flip_rl.testing.world_models import random_world_model  # noqa: E402
 
 SHAPES = WorldShapes(history=2, views=2, image_size=32, horizon=4, num_points=16, embedding_dim=16)
 

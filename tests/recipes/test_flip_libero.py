@@ -227,7 +227,7 @@ def test_recipe_bad_input_is_one_clear_line(tmp_path, capsys):
 
 
 def test_recipe_refuses_store_of_another_shape(tmp_path):
-    from flip_rl.data.store import write_synthetic_store
+    from flip_rl.testing.stores import write_synthetic_store
 
     store = tmp_path / "store"
     write_synthetic_store(store)

@@ -9,10 +9,10 @@ import torch
 
 from flip_rl.config import load_config
 from flip_rl.data.schema import FLOW_POINTS
-from flip_rl.data.store import write_synthetic_store
 from flip_rl.errors import InputError
 from flip_rl.modules.action import PRED_POINTS, FlowCVAE
 from flip_rl.modules.action_diffusion import FlowDiffusion
+from flip_rl.testing.stores import write_synthetic_store
 from flip_rl.trainers.action import evaluate, load_action_module, train
 from flip_rl.trainers.checkpoint import CheckpointError
 

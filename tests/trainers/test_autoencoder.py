@@ -2,7 +2,7 @@ import pytest
 import torch
 
 from flip_rl.config import load_config
-from flip_rl.data.store import write_synthetic_store
+from flip_rl.testing.stores import write_synthetic_store
 from flip_rl.trainers import autoencoder as ae_trainer
 
 from .test_dynamics import OVERRIDES

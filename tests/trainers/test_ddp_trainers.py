@@ -8,7 +8,7 @@ import sys
 
 import pytest
 
-from flip_rl.data.store import write_synthetic_store
+from flip_rl.testing.stores import write_synthetic_store
 from flip_rl.trainers.distributed import rank_seed
 from flip_rl.trainers.trainer import _takes_rank
 

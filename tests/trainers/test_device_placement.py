@@ -13,7 +13,7 @@ from tensordict import TensorDict
 from torch import nn
 
 from flip_rl.config import load_config
-from flip_rl.data.store import write_synthetic_store
+from flip_rl.testing.stores import write_synthetic_store
 from flip_rl.trainers import action as action_trainer
 from flip_rl.trainers import autoencoder as ae_trainer
 from flip_rl.trainers import dynamics as dyn_trainer

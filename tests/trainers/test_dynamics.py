@@ -5,10 +5,10 @@ import torch
 
 from flip_rl.config import load_config
 from flip_rl.data.schema import FLOW_POINTS, FLOW_VISIBLE, FUTURE_PIXELS, HISTORY_PIXELS, LANGUAGE_EMBEDDING
-from flip_rl.data.store import write_synthetic_store
 from flip_rl.errors import InputError
 from flip_rl.modules.dynamics import FUTURE_LATENTS, HISTORY_LATENTS, PRED_FUTURE_PIXELS
 from flip_rl.objectives.dynamics import DynamicsLoss
+from flip_rl.testing.stores import write_synthetic_store
 from flip_rl.trainers import dynamics as dyn_trainer
 
 OVERRIDES = [

@@ -5,8 +5,9 @@ import torch
 from tensordict import TensorDict
 
 from flip_rl.config import load_config
-from flip_rl.data.schema import ACTION, ACTION_MASK, HISTORY_PROPRIO, PROPRIO, make_synthetic_sample
+from flip_rl.data.schema import ACTION, ACTION_MASK, HISTORY_PROPRIO, PROPRIO
 from flip_rl.errors import InputError
+from flip_rl.testing.samples import make_synthetic_sample
 from flip_rl.trainers.checkpoint import CheckpointError
 from flip_rl.trainers.policy import action_stats, evaluate, load_policy, train
 
@@ -129,7 +130,7 @@ def test_training_learns_the_chunks(tmp_path):
 
 
 def test_train_from_a_clip_store_on_disk(tmp_path):
-    from flip_rl.data.store import write_synthetic_store
+    from flip_rl.testing.stores import write_synthetic_store
 
     write_synthetic_store(tmp_path / "store", views=2, horizon=4, length=20)
     cfg = _cfg(steps=20, **{"annotate.horizon": 4})

@@ -8,9 +8,9 @@ import pytest
 import torch
 
 from flip_rl.config import load_config
-from flip_rl.data.toy_episodes import make_toy_store
 from flip_rl.data.value_samples import view_pixels
 from flip_rl.errors import InputError
+from flip_rl.testing.toy_episodes import make_toy_store
 from flip_rl.trainers.checkpoint import CheckpointError, read_meta
 from flip_rl.trainers.value import evaluate, load_value_module, train
 
@@ -134,7 +134,7 @@ def test_bad_paths_are_clear_errors(tmp_path):
 
 
 def test_trains_on_a_clip_store_on_disk(tmp_path):
-    from flip_rl.data.store import write_synthetic_store
+    from flip_rl.testing.stores import write_synthetic_store
 
     write_synthetic_store(tmp_path / "store", tasks=2, episodes_per_task=2, length=8, image_size=32)
     cfg = load_config("tiny", SMALL + ["value.train.steps=2", "value.train.batch_size=4"])

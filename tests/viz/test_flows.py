@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 
 from flip_rl.cli import main
-from flip_rl.data.store import write_synthetic_store
 from flip_rl.errors import InputError
+from flip_rl.testing.stores import write_synthetic_store
 from flip_rl.viz.flows import direction_colours, draw_flow, flow_comparison
 
 

@@ -10,8 +10,8 @@ import torch
 import flip_rl.trainers.value as value_trainer
 import flip_rl.viz.values as viz_values
 from flip_rl.config import load_config
-from flip_rl.data.toy_episodes import make_toy_store
 from flip_rl.errors import InputError
+from flip_rl.testing.toy_episodes import make_toy_store
 from flip_rl.viz.values import cli, plot_value_curves
 
 pytestmark = pytest.mark.usefixtures("one_thread")

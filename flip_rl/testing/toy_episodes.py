@@ -1,8 +1,8 @@
 """Toy episode stores: the ClipStore's episode interface in memory, filled with clearly distinct toy tasks.
 
-Used by the value module's tests and as its benchmark's fallback when no real store exists. Task k moves a
-bright square across a background of its own colour in its own direction, so progress and task identity are
-both visible in every frame. Failed episodes stop halfway.
+Used by the value module's tests (value samples, the value loss and trainer, the value-curve figures). Task k
+moves a bright square across a background of its own colour in its own direction, so progress and task
+identity are both visible in every frame. Failed episodes stop halfway.
 
     store = make_toy_store(tasks=2, episodes_per_task=4, val_per_task=1, failures_per_task=1)
     store.episode_ids("train"); store.episode(eid)  # TensorDict[T]: ("obs","pixels") T×V×3×H×W uint8, ...

@@ -1,0 +1,39 @@
+"""A random acting agent: an untrained diffusion policy behind :class:`~flip_rl.collectors.agent.ActingAgent`,
+for timing the acting path (env steps, closed-loop evaluation) without a checkpoint.
+
+    agent = random_dp_agent(load_config("tiny"))
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Any
+
+import torch
+
+from flip_rl.collectors.agent import ActingAgent
+from flip_rl.envs.observations import PROPRIO_DIM
+from flip_rl.modules.policy import PlanConditionedDiffusionPolicy, PolicyDims
+
+
+def random_dp_agent(cfg: Any, embedding_dim: int = 384, seed: int = 0) -> ActingAgent:
+    """An untrained ``dp`` agent of ``cfg.policy`` (random weights, zero language embedding), for timing the
+    acting path without a checkpoint; shapes from ``cfg`` (``data.history``, ``env.views`` / ``image_size``)."""
+    pcfg = dataclasses.replace(cfg.policy, variant="dp")
+    dims = PolicyDims(
+        history=cfg.data.history,
+        views=len(cfg.env.views),
+        image_size=cfg.env.image_size,
+        proprio_dim=PROPRIO_DIM,
+        embedding_dim=embedding_dim,
+        plan_horizon=cfg.annotate.horizon,
+        num_points=cfg.annotate.grid**2,
+    )
+    torch.manual_seed(seed)
+    policy = PlanConditionedDiffusionPolicy(pcfg, dims).eval()
+    return ActingAgent(
+        policy, None, n_action_steps=pcfg.n_action_steps, language_embedding=torch.zeros(embedding_dim)
+    )
+
+
+__all__ = ["random_dp_agent"]
