@@ -353,6 +353,10 @@ class PolicyConfig:
     use_flow_visibility: bool = False  # planner flows carry no visibility: off keeps train = act inputs
     use_proprio: bool = True
     normalize_proprio: bool = True  # proprio → [-1, 1] by the training rows' per-dimension min/max
+    # which proprio values the policy reads ([]: all). The 15 robot values are joints 0-6, fingers 7-8, hand
+    # position 9-11 and hand orientation 12-14 as an axis-angle vector, which jumps by ~2π where the angle
+    # crosses π (the hand pointing down, as in LIBERO's tasks); 0-11 leaves it out (the joints fix it anyway)
+    proprio_indices: list[int] = field(default_factory=list)
     random_shift: int = _loss(4)  # training augmentation: shift history images by up to this many pixels
     train_timesteps: int = 100  # DDPM steps of the training noise schedule
     beta_schedule: str = "squaredcos_cap_v2"

@@ -259,7 +259,15 @@ class PolicyNetwork(nn.Module):
         nn.init.normal_(self.view_embed, std=0.02)
         nn.init.normal_(self.type_embed, std=0.02)
         self.language = nn.Linear(dims.embedding_dim, d)
-        self.proprio = nn.Linear(dims.proprio_dim, d) if cfg.use_proprio else None
+        self.proprio_indices = [int(i) for i in cfg.proprio_indices]
+        bad = [i for i in self.proprio_indices if not 0 <= i < dims.proprio_dim]
+        if bad or len(set(self.proprio_indices)) != len(self.proprio_indices):
+            raise InputError(
+                f"policy.proprio_indices={cfg.proprio_indices}: expected distinct indices in "
+                f"0..{dims.proprio_dim - 1} (the data's proprio has {dims.proprio_dim} values)"
+            )
+        proprio_in = len(self.proprio_indices) or dims.proprio_dim
+        self.proprio = nn.Linear(proprio_in, d) if cfg.use_proprio else None
         # proprio in [-1, 1] by the training data's min/max (joint angles in rad and finger positions in m
         # differ in range by ~50×); identity until the trainer sets the statistics
         self.proprio_normalizer = MinMaxNormalizer(dims.proprio_dim) if cfg.normalize_proprio else None
@@ -355,6 +363,8 @@ class PolicyNetwork(nn.Module):
             prop = history_proprio.float()
             if self.proprio_normalizer is not None:
                 prop = self.proprio_normalizer.normalize(prop)
+            if self.proprio_indices:
+                prop = prop[..., self.proprio_indices]
             tokens.append(self.proprio(prop) + times + self.type_embed[1])
         hist = history_pixels.float() / 127.5 - 1
         if augment and self.cfg.random_shift > 0:
@@ -450,6 +460,7 @@ LEGACY_NETWORK_FIELDS = {
     "global_condition": False,
     "normalize_proprio": False,
     "image_pool": "avg",
+    "proprio_indices": [],
 }
 
 

@@ -254,3 +254,21 @@ def test_snap_last_dim_picks_the_nearest_level():
     out = snap_last_dim(x, [-1.0, 0.5])
     assert out[:, 1].tolist() == [-1.0, 0.5, 0.5, 0.5] and torch.equal(out[:, 0], x[:, 0])
     assert snap_last_dim(x, []) is x
+
+
+def test_proprio_indices_pick_what_the_policy_reads():
+    td = _sample()  # proprio of 9 values
+    policy, _ = _policy("dp", td=td, proprio_indices=[0, 2, 5])
+    _randomize(policy)
+    assert policy.network.proprio.in_features == 3
+    other = td.clone()
+    other["history", "proprio"][..., [1, 3, 4, 6, 7, 8]] += 5.0  # only values the policy does not read
+    a = policy.sample(td, generator=torch.Generator().manual_seed(1))
+    b = policy.sample(other, generator=torch.Generator().manual_seed(1))
+    torch.testing.assert_close(a, b)
+    other["history", "proprio"][..., 2] += 5.0  # one it reads
+    c = policy.sample(other, generator=torch.Generator().manual_seed(1))
+    assert not torch.allclose(a, c)
+    for bad in ([0, 9], [1, 1]):
+        with pytest.raises(InputError, match="policy.proprio_indices"):
+            _policy("dp", td=td, proprio_indices=bad)
