@@ -18,8 +18,9 @@ shows (off-centre above the object, pressing on it, an empty grasp) and has lear
    the policy episode and step), ready for annotation into a store.
 
 The takeover plan (which episode, which step, its state) is written to ``out/takeovers.json`` before the
-expert runs, and a rerun with the same ``out`` reuses it and the demos already written, so an interrupted
-collection loses at most the episode in flight.
+expert runs, and a rerun with the same ``out`` reuses it and the demos already written: an interruption in
+the expert's part loses at most the episode in flight. The policy's episodes are not kept one by one: an
+interruption before the plan is written runs them all again.
 """
 
 from __future__ import annotations
