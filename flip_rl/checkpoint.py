@@ -14,6 +14,12 @@ previous one as ``latest``; so does a write that fails (disk full, ``ulimit -f``
 :class:`CheckpointError`. Nothing is ever unpickled: safetensors for tensors, JSON for the rest. The weights
 file carries a crc32 of its tensors in its header (``optim.pt``'s is in meta.json): a truncated or edited file
 is one :class:`CheckpointError` naming it, and so are weights that do not fit the config in meta.json.
+
+A load checked against a config record compares what defines the network only: the record as seen through
+``net_view`` (:func:`flip_rl.config.net_record`, which the trainers pass: a module section cut to its ``net``
+fields), so a changed evaluation, loss or training setting never blocks a load. This module sits beside
+:mod:`flip_rl.config` in the import layers and does not know the fields' lifetimes itself: without a
+``net_view`` the whole record is compared.
 """
 
 from __future__ import annotations
@@ -21,7 +27,7 @@ from __future__ import annotations
 import json
 import shutil
 import zlib
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from pathlib import Path
 from typing import Any
 
@@ -36,6 +42,9 @@ from flip_rl.io import atomic_dir, describe_io_error, write_text_atomic
 WEIGHTS = "weights.safetensors"
 OPTIM = "optim.pt"
 CRC_KEY = "flip_rl.crc32"  # safetensors header metadata: crc32 of the tensors' bytes, in key order
+
+# The part of a config record that defines the network (flip_rl.config.net_record): what a load compares.
+RecordView = Callable[[Mapping[str, Any]], Mapping[str, Any]]
 
 
 class CheckpointError(InputError):
@@ -124,10 +133,17 @@ def config_mismatches(
 class CheckpointManager:
     """Saves and restores named modules and optimizers under ``directory``; keeps the ``keep`` newest."""
 
-    def __init__(self, directory: str | Path, config: Mapping[str, Any] | None = None, keep: int = 2):
+    def __init__(
+        self,
+        directory: str | Path,
+        config: Mapping[str, Any] | None = None,
+        keep: int = 2,
+        net_view: RecordView | None = None,
+    ):
         self.directory = Path(directory)
         self.config = dict(config or {})
         self.keep = keep
+        self.net_view = net_view  # what load(check_config=True) compares (see load_checkpoint)
 
     def clean_incomplete(self) -> list[Path]:
         """Remove temporary directories left by a checkpoint write that was killed; returns them."""
@@ -202,11 +218,14 @@ class CheckpointManager:
         check_config: bool = True,
         map_location: str | torch.device = "cpu",
     ) -> dict[str, Any]:
-        """Load weights (and optimizer state) into the given objects; returns the checkpoint's meta dict."""
+        """Load weights (and optimizer state) into the given objects; returns the checkpoint's meta dict.
+        ``check_config``: the checkpoint's config record must match :attr:`config` as seen through
+        :attr:`net_view` (see :func:`load_checkpoint`)."""
         path = Path(path) if path is not None else self.latest()
         if path is None:
             raise CheckpointError(f"no checkpoint found in {self.directory}")
-        return load_checkpoint(path, modules, optimizers, self.config if check_config else None, map_location)
+        expected = self.config if check_config else None
+        return load_checkpoint(path, modules, optimizers, expected, map_location, net_view=self.net_view)
 
 
 def read_meta(path: str | Path) -> dict[str, Any]:
@@ -232,17 +251,31 @@ def load_checkpoint(
     optimizers: Mapping[str, Any] | None = None,
     expected_config: Mapping[str, Any] | None = None,
     map_location: str | torch.device = "cpu",
+    *,
+    net_view: RecordView | None = None,
 ) -> dict[str, Any]:
-    """Load a checkpoint directory into ``modules``; raise :class:`CheckpointError` naming any mismatch."""
+    """Load a checkpoint directory into ``modules``; raise :class:`CheckpointError` naming any mismatch.
+
+    With ``expected_config``, the checkpoint's config record must match it in what ``net_view`` keeps of
+    both (:func:`flip_rl.config.net_record`: the ``net`` fields of each module section, the other entries
+    whole; None: the whole record): a difference there is one :class:`CheckpointError` naming each key.
+    Other differences (evaluation, loss, training settings) are no error; :func:`config_mismatches` of the
+    returned ``meta["config"]`` and ``expected_config`` lists them."""
     path = Path(path)
     if (path / "latest").exists():
         path = path / (path / "latest").read_text().strip()
     meta = read_meta(path)
     if expected_config is not None:
-        diffs = config_mismatches(meta.get("config", {}), expected_config)
+        view = net_view or dict
+        diffs = config_mismatches(view(meta.get("config", {})), view(expected_config))
         if diffs:
+            what = (
+                "network (evaluation, loss and training settings may change; these may not)"
+                if net_view is not None
+                else "configuration"
+            )
             raise CheckpointError(
-                f"{path}: checkpoint was written for another configuration:\n  " + "\n  ".join(diffs)
+                f"{path}: checkpoint was written for another {what}:\n  " + "\n  ".join(diffs)
             )
     weights = path / WEIGHTS
     tensors = read_weights(weights, map_location)

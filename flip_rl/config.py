@@ -9,6 +9,7 @@ GPU: the paper's where it states them, else the official FLIP code's, else ours 
 from __future__ import annotations
 
 import dataclasses
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -412,6 +413,20 @@ def section(cfg: Any, which: str) -> dict[str, Any]:
     ``section(cfg.action, "net")`` is what a resume compares."""
     names = set(lifetime_fields(type(cfg), which))
     return {k: v for k, v in dataclasses.asdict(cfg).items() if k in names}
+
+
+def net_record(record: Mapping[str, Any]) -> dict[str, Any]:
+    """A checkpoint's config record with every module section (``"action"``, ``"policy"``, ...: the keys of
+    :data:`MODULE_CONFIGS`) cut to its ``net`` fields; the other entries (shapes, dims, the autoencoder
+    architecture) as they are. Keys a section holds that its config class no longer has are kept, so they
+    still differ; ``loss`` / ``train`` / ``eval`` fields, stored by older records or not, are dropped. What a
+    resume or a checkpoint load compares (``flip_rl.checkpoint.load_checkpoint(..., net_view=net_record)``)."""
+    out = dict(record)
+    for name, cls in MODULE_CONFIGS.items():
+        if isinstance(record.get(name), Mapping):
+            known = {f.name for f in dataclasses.fields(cls)}
+            out[name] = {k: v for k, v in record[name].items() if k not in known or lifetime(cls, k) == "net"}
+    return out
 
 
 @dataclass

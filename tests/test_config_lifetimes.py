@@ -21,10 +21,11 @@ from flip_rl.config import (
     lifetime,
     lifetime_fields,
     load_config,
+    net_record,
     section,
 )
 from flip_rl.modules.policy import RUNTIME_FIELDS
-from flip_rl.modules.pretrained import net_record, net_section, network_section
+from flip_rl.modules.pretrained import net_section, network_section
 from flip_rl.trainers.checkpoint import CheckpointError, read_meta
 from flip_rl.trainers.trainer import Trainer
 

@@ -21,7 +21,6 @@ from __future__ import annotations
 
 import dataclasses
 import json
-from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, TypeVar
@@ -39,7 +38,7 @@ from flip_rl.checkpoint import (
     read_weights,
     write_weights,
 )
-from flip_rl.config import MODULE_CONFIGS, lifetime, section
+from flip_rl.config import section
 from flip_rl.io import atomic_dir, describe_io_error
 
 CONFIG = "config.json"
@@ -67,27 +66,14 @@ class PretrainedSource:
 def network_section(cfg: Any) -> dict[str, Any]:
     """A module's config dataclass as a dict without its ``train`` settings: what a checkpoint or pretrained
     record stores (``net``, ``loss`` and ``eval`` fields: a loaded module keeps its sampling settings, e.g.
-    ``dynamics.num_inference_steps``). A resume compares only its ``net`` fields (:func:`net_record`)."""
+    ``dynamics.num_inference_steps``). A resume or a checkpoint load compares only its ``net`` fields
+    (:func:`flip_rl.config.net_record`)."""
     return {k: v for k, v in dataclasses.asdict(cfg).items() if k != "train"}
 
 
 def net_section(cfg: Any) -> dict[str, Any]:
     """The ``net`` fields of a module config (:func:`flip_rl.config.section`): what a resume must match."""
     return section(cfg, "net")
-
-
-def net_record(record: Mapping[str, Any]) -> dict[str, Any]:
-    """A checkpoint's config record with every module section (``"action"``, ``"policy"``, ...: the keys of
-    :data:`flip_rl.config.MODULE_CONFIGS`) cut to its ``net`` fields; the other entries (shapes, dims, the
-    autoencoder architecture) as they are. Keys a section holds that its config class no longer has are
-    kept, so they still differ; ``loss`` / ``train`` / ``eval`` fields, stored by older records or not, are
-    dropped."""
-    out = dict(record)
-    for name, cls in MODULE_CONFIGS.items():
-        if isinstance(record.get(name), Mapping):
-            known = {f.name for f in dataclasses.fields(cls)}
-            out[name] = {k: v for k, v in record[name].items() if k not in known or lifetime(cls, k) == "net"}
-    return out
 
 
 def is_pretrained_dir(path: str | Path) -> bool:

@@ -33,10 +33,9 @@ from torch import nn
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm.auto import tqdm
 
-from flip_rl.checkpoint import CheckpointError, CheckpointManager, config_mismatches, read_meta
-from flip_rl.config import TrainConfig
+from flip_rl.checkpoint import CheckpointManager, config_mismatches
+from flip_rl.config import TrainConfig, net_record
 from flip_rl.errors import InputError
-from flip_rl.modules.pretrained import net_record
 from flip_rl.trainers.distributed import barrier, init_distributed
 
 
@@ -177,7 +176,7 @@ class Trainer:
         scaled = self.amp_dtype is torch.float16 and self.device.type in ("cuda", "cpu")
         self.scaler = torch.amp.GradScaler("cuda" if self.device.type == "cuda" else "cpu", enabled=scaled)
         self.ckpt = CheckpointManager(
-            self.run_dir / "ckpt", config=dict(config or {}), keep=cfg.keep_checkpoints
+            self.run_dir / "ckpt", config=dict(config or {}), keep=cfg.keep_checkpoints, net_view=net_record
         )
         self.step = 0
         self.resume_changes: list[str] = []  # loss / train / eval settings that differ from the resumed ones
@@ -230,19 +229,11 @@ class Trainer:
         latest = self.ckpt.latest()
         if latest is None:
             return False
-        saved = read_meta(latest).get("config", {})
-        diffs = config_mismatches(net_record(saved), net_record(self.ckpt.config))
-        if diffs:
-            raise CheckpointError(
-                f"{latest}: checkpoint was written for another configuration (a resume may change only "
-                "loss, train and eval settings):\n  " + "\n  ".join(diffs)
-            )
-        self.resume_changes = config_mismatches(saved, self.ckpt.config)
+        # the manager compares the net fields (its net_view) before it loads anything
+        meta = self.ckpt.load(self._objects(), self._optimizers(), path=latest, map_location=self.device)
+        self.resume_changes = config_mismatches(meta.get("config", {}), self.ckpt.config)
         if self.resume_changes and self.progress:
             print(f"[{self.name}] resuming {latest} with changed settings: " + "; ".join(self.resume_changes))
-        meta = self.ckpt.load(
-            self._objects(), self._optimizers(), path=latest, check_config=False, map_location=self.device
-        )
         self.step = int(meta["step"])
         # checkpoints written before the count was saved: the EMA had one update per step
         n_averaged = int(meta.get("extra", {}).get("ema_n_averaged", self.step))

@@ -43,3 +43,51 @@ def test_wrong_shape_and_truncated_file(tmp_path):
 def test_missing_checkpoint(tmp_path):
     with pytest.raises(CheckpointError, match="no checkpoint"):
         CheckpointManager(tmp_path).load({"model": nn.Linear(1, 1)})
+
+
+# -- a checked load compares the network-defining part of the record only (flip_rl.config.net_record) -------
+
+
+def _policy_record(**policy):
+    import dataclasses
+
+    from flip_rl.config import PolicyConfig
+
+    # the whole section, its nested TrainConfig included: what a record may hold at most
+    return {"policy": dataclasses.asdict(PolicyConfig(**policy)), "shapes": {"history": 2}}
+
+
+@pytest.mark.parametrize(
+    "changed",
+    [{"inference_steps": 3}, {"train": {"lr": 1e-2}}],  # an eval-lifetime field; a train-lifetime one
+    ids=["eval", "train"],
+)
+def test_a_changed_eval_or_train_setting_loads(tmp_path, changed):
+    from flip_rl.config import TrainConfig, net_record
+
+    model = nn.Linear(3, 2)
+    CheckpointManager(tmp_path, config=_policy_record(), net_view=net_record).save(1, {"model": model})
+    if "train" in changed:
+        changed = {"train": TrainConfig(**changed["train"])}
+    expected = _policy_record(**changed)
+    other = nn.Linear(3, 2)
+    meta = load_checkpoint(tmp_path, {"model": other}, expected_config=expected, net_view=net_record)
+    torch.testing.assert_close(other.weight, model.weight)
+    assert meta["step"] == 1
+    mgr = CheckpointManager(tmp_path, config=expected, net_view=net_record)
+    assert mgr.load({"model": nn.Linear(3, 2)})["step"] == 1  # check_config=True
+    # without the net view the whole record is compared, as before
+    with pytest.raises(CheckpointError, match="policy.(inference_steps|train.lr)"):
+        load_checkpoint(tmp_path, {"model": nn.Linear(3, 2)}, expected_config=expected)
+
+
+def test_a_changed_net_field_is_refused_naming_it_and_only_it(tmp_path):
+    from flip_rl.config import net_record
+
+    CheckpointManager(tmp_path, config=_policy_record()).save(1, {"model": nn.Linear(3, 2)})
+    expected = _policy_record(hidden=32, inference_steps=3)
+    with pytest.raises(CheckpointError, match=r"policy\.hidden: checkpoint has 96, expected 32") as e:
+        load_checkpoint(tmp_path, {"model": nn.Linear(3, 2)}, expected_config=expected, net_view=net_record)
+    assert "inference_steps" not in str(e.value)
+    with pytest.raises(CheckpointError, match=r"policy\.hidden"):
+        CheckpointManager(tmp_path, config=expected, net_view=net_record).load({"model": nn.Linear(3, 2)})
