@@ -22,7 +22,7 @@ import math
 from pathlib import Path
 from typing import Any
 
-from flip_rl.collectors.closed_loop import EPISODES_FILE, read_episode_log, summarize
+from flip_rl.evaluation.closed_loop import EPISODES_FILE, read_episode_log, summarize
 
 RESULT_FILE = "closed_loop.json"
 # header fields that differ between the runs a row pools on purpose

@@ -7,7 +7,7 @@ processes), each without cameras (physics only) and with two 64-px views. The po
 expert of the task (``--actions expert``, the expert runs inside the env) or takes random actions. The rate
 counts the ``--steps`` frames after the first batch (env construction and worker start-up excluded; they are
 printed separately). With ``ray`` importable, torchrl's ``RayCollector`` (2 Ray actors, set up as
-``collect.backend=ray`` does: :func:`flip_rl.collectors.ray_backend.make_ray_collector`) is timed too;
+``collect.backend=ray`` does: :func:`flip_rl.rollouts.ray_backend.make_ray_collector`) is timed too;
 otherwise a skip line says so (``pip install flip_rl[ray]``).
 """
 
@@ -57,7 +57,7 @@ class BenchEnvFactory:
 def _policy(expert: bool):
     if not expert:
         return None  # the collector's RandomPolicy over the env's action spec
-    from flip_rl.collectors.demos import expert_action_policy
+    from flip_rl.rollouts.demos import expert_action_policy
 
     return expert_action_policy()
 
@@ -75,7 +75,7 @@ def time_collector(kind: str, factory: BenchEnvFactory, steps: int, frames_per_b
         col = cls([factory, factory], _policy(factory.expert), **common)
         workers = 2
     elif kind == "RayCollector":
-        from flip_rl.collectors.ray_backend import make_ray_collector
+        from flip_rl.rollouts.ray_backend import make_ray_collector
 
         # flip_rl's RayCollector set-up (collect.backend=ray): local Ray, CPU actors, first-ready batches
         col = make_ray_collector(

@@ -4,7 +4,7 @@
     OMP_NUM_THREADS=1 python benchmarks/eval_throughput.py --episodes 2 --max-steps 20   # a smoke run
     OMP_NUM_THREADS=1 python benchmarks/eval_throughput.py --policy runs/tiny/policy     # a trained policy
 
-Runs :func:`~flip_rl.collectors.closed_loop.evaluate_closed_loop` (no out_dir, no videos) on the same
+Runs :func:`~flip_rl.evaluation.closed_loop.evaluate_closed_loop` (no out_dir, no videos) on the same
 episodes (task, init states ``--init-state-offset`` on, step limit ``--max-steps``) once per worker count,
 with the same agent: by default the ``dp`` acting agent of the preset's policy settings with random weights
 (its output layer starts at zero, so it holds the arm still and every episode runs to the step limit;
@@ -39,9 +39,9 @@ def main(argv: list[str] | None = None) -> int:
     command = sys.argv[1:] if argv is None else list(argv)
     args = p.parse_args(command)
     torch.set_num_threads(1)
-    from flip_rl.collectors.closed_loop import evaluate_closed_loop, make_agent
-    from flip_rl.collectors.evaluation import world_model_dir_of
     from flip_rl.config import load_config
+    from flip_rl.evaluation.closed_loop import evaluate_closed_loop, make_agent
+    from flip_rl.evaluation.evaluation import world_model_dir_of
     from flip_rl.testing.agents import random_dp_agent
 
     cfg = load_config(args.preset)

@@ -8,7 +8,7 @@ Prints one line per split (normalised MSE of the executed part of each chunk, pe
 gripper-command agreement), per split and ``--frames`` index the between-demo agreement (correlation /
 RMSE / spread across demos of the mean executed action, per dimension) and, with ``--follow N``, one line per followed demo (the step where the end
 effector first left the demo's path by more than ``--tolerance`` m, the largest distance, success).
-See :mod:`flip_rl.collectors.policy_diagnostics`.
+See :mod:`flip_rl.evaluation.policy_diagnostics`.
 """
 
 from __future__ import annotations
@@ -19,9 +19,9 @@ import sys
 
 import torch
 
-from flip_rl.collectors.policy_diagnostics import between_demo_agreement, follow_demo, open_loop_errors
 from flip_rl.config import load_config
 from flip_rl.data.store import ClipStore
+from flip_rl.evaluation.policy_diagnostics import between_demo_agreement, follow_demo, open_loop_errors
 from flip_rl.trainers.policy import load_policy
 
 
@@ -74,7 +74,7 @@ def main(argv: list[str] | None = None) -> int:
             )
             print(f"between demos {split:5s} frame {f:3d} ({row['demos']} demos): corr/rmse/spread {cells}")
     if args.follow:
-        from flip_rl.collectors.closed_loop import make_agent_env
+        from flip_rl.evaluation.closed_loop import make_agent_env
 
         info = store.episodes[store.episode_ids("train")[0]]
         env = make_agent_env(cfg, info["suite"], int(info["task_id"]), policy.dims.image_size, 0)

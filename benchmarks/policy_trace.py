@@ -16,10 +16,10 @@ import argparse
 import numpy as np
 import torch
 
-from flip_rl.collectors.closed_loop import make_agent, make_agent_env
 from flip_rl.config import load_config
 from flip_rl.data.schema import ACTION, EPISODE, PROPRIO
 from flip_rl.data.store import open_store
+from flip_rl.evaluation.closed_loop import make_agent, make_agent_env
 
 COLUMNS = "step, hand - object x / y / z (m), object z (m), finger (m), action x / y / z / gripper"
 

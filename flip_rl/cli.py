@@ -15,15 +15,15 @@ from flip_rl.errors import InputError
 
 # sub-command -> "module:function"; the function takes the parsed argparse.Namespace and returns an exit code.
 _HANDLERS: dict[str, str] = {
-    "collect": "flip_rl.collectors.demos:cli_collect",
+    "collect": "flip_rl.rollouts.demos:cli_collect",
     "import": "flip_rl.data.hdf5:cli_import",
     "annotate": "flip_rl.annotate.pipeline:cli_annotate",
     "train": "flip_rl.trainers.dispatch:cli_train",
-    "eval": "flip_rl.collectors.evaluation:cli_eval",
+    "eval": "flip_rl.evaluation.evaluation:cli_eval",
     "viz": "flip_rl.viz.dispatch:cli_viz",
     "plan": "flip_rl.planners.long_horizon:cli_plan",
-    "finetune": "flip_rl.collectors.finetune:cli_finetune",
-    "recover": "flip_rl.collectors.recovery:cli_recover",
+    "finetune": "flip_rl.rollouts.finetune:cli_finetune",
+    "recover": "flip_rl.rollouts.recovery:cli_recover",
     "verify": "flip_rl.data.store:cli_verify",
 }
 

@@ -56,7 +56,7 @@ class Run:
 
 # -- stages ----------------------------------------------------------------------------------------
 def stage_collect(run: Run) -> dict[str, Any]:
-    from flip_rl.collectors.demos import collect_demos
+    from flip_rl.rollouts.demos import collect_demos
 
     cfg = run.cfg
     if cfg.data.hdf5:
@@ -149,7 +149,7 @@ def stage_plan(run: Run) -> dict[str, Any]:
 
 
 def stage_eval(run: Run) -> dict[str, Any]:
-    from flip_rl.collectors.closed_loop import evaluate_closed_loop
+    from flip_rl.evaluation.closed_loop import evaluate_closed_loop
 
     out = run.dir / "eval"
     # every finished episode is in eval/episodes.jsonl at once: a rerun of an interrupted stage continues

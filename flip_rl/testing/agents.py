@@ -1,4 +1,4 @@
-"""A random acting agent: an untrained diffusion policy behind :class:`~flip_rl.collectors.agent.ActingAgent`,
+"""A random acting agent: an untrained diffusion policy behind :class:`~flip_rl.agents.agent.ActingAgent`,
 for timing the acting path (env steps, closed-loop evaluation) without a checkpoint.
 
     agent = random_dp_agent(load_config("tiny"))
@@ -11,7 +11,7 @@ from typing import Any
 
 import torch
 
-from flip_rl.collectors.agent import ActingAgent
+from flip_rl.agents.agent import ActingAgent
 from flip_rl.envs.observations import PROPRIO_DIM
 from flip_rl.modules.policy import PlanConditionedDiffusionPolicy, PolicyDims
 

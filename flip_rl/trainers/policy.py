@@ -215,13 +215,13 @@ def evaluate(cfg: FlipConfig, store: Any, ckpt: str | Path, out_dir: str | None 
 
     Masked action MSE on held-out chunks for each DDIM step count of ``eval_steps_sweep`` (and
     ``inference_steps``), against the mean-action baseline; writes ``out_dir/policy_eval.json``. The closed
-    loop in LIBERO is :func:`flip_rl.collectors.closed_loop.evaluate_closed_loop` (``flip-rl eval policy``
-    without ``--store``, through :func:`flip_rl.collectors.evaluation.evaluate_policy`).
+    loop in LIBERO is :func:`flip_rl.evaluation.closed_loop.evaluate_closed_loop` (``flip-rl eval policy``
+    without ``--store``, through :func:`flip_rl.evaluation.evaluation.evaluate_policy`).
     """
     if store is None:
         raise InputError(
             "policy evaluate: the offline evaluation needs a clip store (--store STORE); the closed loop in "
-            "LIBERO is flip_rl.collectors.closed_loop.evaluate_closed_loop (`flip-rl eval policy` without --store)"
+            "LIBERO is flip_rl.evaluation.closed_loop.evaluate_closed_loop (`flip-rl eval policy` without --store)"
         )
     store = open_store(store, cfg)
     policy = load_policy(ckpt, device=cfg.device, cfg=cfg.policy)

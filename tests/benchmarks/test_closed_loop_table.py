@@ -8,7 +8,7 @@ from pathlib import Path
 
 import pytest
 
-from flip_rl.collectors.closed_loop import EPISODES_FILE, open_episode_log, wilson_interval
+from flip_rl.evaluation.closed_loop import EPISODES_FILE, open_episode_log, wilson_interval
 
 SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "closed_loop_table.py"
 

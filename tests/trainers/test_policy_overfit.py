@@ -9,10 +9,10 @@ import math
 import pytest
 import torch
 
-from flip_rl.collectors.policy_diagnostics import open_loop_errors
 from flip_rl.config import load_config
 from flip_rl.data.schema import ACTION
 from flip_rl.data.store import ClipStore
+from flip_rl.evaluation.policy_diagnostics import open_loop_errors
 from flip_rl.testing.stores import synthetic_episode
 from flip_rl.trainers.policy import load_policy, train
 

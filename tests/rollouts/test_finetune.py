@@ -3,17 +3,17 @@ import json
 
 import pytest
 import torch
-from agent_fakes import DIMS, CountingEnv
+from agents.agent_fakes import DIMS, CountingEnv
 from tensordict import TensorDict
 from torchrl.envs import InitTracker, TransformedEnv
 
-from flip_rl.collectors.agent import ActingAgent
-from flip_rl.collectors.finetune import finetune, rollout_rows
+from flip_rl.agents.agent import ActingAgent
 from flip_rl.config import load_config
 from flip_rl.data.language import make_language_encoder
 from flip_rl.data.schema import ACTION, ACTION_MASK, FLOW_POINTS, FLOW_VISIBLE, PIXELS, SUCCESS, grid_points
 from flip_rl.data.store import ClipStore
 from flip_rl.errors import InputError
+from flip_rl.rollouts.finetune import finetune, rollout_rows
 from flip_rl.testing.stores import write_synthetic_store
 from flip_rl.trainers.checkpoint import read_meta
 from flip_rl.trainers.policy import load_policy, train

@@ -1,12 +1,12 @@
 import numpy as np
 import pytest
 import torch
-from agent_fakes import CountingEnv, _agent
+from agents.agent_fakes import CountingEnv, _agent
 from torchrl.envs import InitTracker, TransformedEnv
 
-from flip_rl.collectors.agent import REPLANNED
-from flip_rl.collectors.closed_loop import episode_frames, run_task, summarize, wilson_interval
+from flip_rl.agents.agent import REPLANNED
 from flip_rl.data.schema import PIXELS
+from flip_rl.evaluation.closed_loop import episode_frames, run_task, summarize, wilson_interval
 
 torch.set_num_threads(1)
 

@@ -111,7 +111,7 @@ def _stop_here(marker: Path) -> None:
 
 
 def main(out: str, marker: str, moment: str, episodes: int) -> None:
-    from flip_rl.collectors.demos import collect_demos
+    from flip_rl.rollouts.demos import collect_demos
 
     out_dir, marker_path = Path(out), Path(marker)
     demo = out_dir / f"{TASK}_demo.hdf5"

@@ -6,17 +6,17 @@ import sys
 
 import pytest
 import torch
-from agent_fakes import CountingEnv, _agent
+from agents.agent_fakes import CountingEnv, _agent
 from torchrl.data import Unbounded
 from torchrl.envs import InitTracker, TransformedEnv
 
-from flip_rl.collectors.closed_loop import (
+from flip_rl.config import FlipConfig
+from flip_rl.errors import BusyError, InputError
+from flip_rl.evaluation.closed_loop import (
     EPISODES_FILE,
     evaluate_closed_loop,
     read_episode_log,
 )
-from flip_rl.config import FlipConfig
-from flip_rl.errors import BusyError, InputError
 
 torch.set_num_threads(1)
 

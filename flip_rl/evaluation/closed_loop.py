@@ -3,7 +3,7 @@
     result = evaluate_closed_loop(cfg, "runs/tiny/policy", world_model_dir="runs/tiny",
                                   suite="libero_10", tasks=[0, 1], episodes=2, out_dir="runs/tiny/eval")
 
-For each task a TorchRL ``Collector`` runs the :class:`~flip_rl.collectors.agent.ActingAgent` in the
+For each task a TorchRL ``Collector`` runs the :class:`~flip_rl.agents.agent.ActingAgent` in the
 LIBERO env (``trajs_per_batch=1``: one complete episode per yield), cycling through the fixed initial
 states from ``init_state_offset``. An episode ends at the first successful step or after
 ``max_episode_steps``. Reported: success per task and overall (with a Wilson 95% interval), mean
@@ -19,7 +19,7 @@ Seeding. Episode ``(task, init state i)`` has the seed offset ``1000·task + i``
 global RNG is seeded ``cfg.seed + offset`` and the planner's seed sequence restarted at
 ``cfg.planner.seed + offset`` before the episode's first action. With N workers, the agent samples that
 episode's row alone from a ``torch.Generator`` seeded ``cfg.seed + offset`` and the planner seed state
-``cfg.planner.seed + offset`` (:meth:`~flip_rl.collectors.agent.ActingAgent.seed_row`): the same draws,
+``cfg.planner.seed + offset`` (:meth:`~flip_rl.agents.agent.ActingAgent.seed_row`): the same draws,
 so an episode's outcome does not depend on the worker count, nor on the episodes running beside it
 (for policies and planners whose only randomness is that noise).
 
@@ -50,7 +50,7 @@ from torchrl.envs import EnvBase, InitTracker, ParallelEnv, TransformedEnv
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
-from flip_rl.collectors.agent import REPLANNED, ActingAgent
+from flip_rl.agents.agent import REPLANNED, ActingAgent
 from flip_rl.config import FlipConfig
 from flip_rl.data.schema import ACTION, FIXTURE_POSE, PIXELS, SIM_STATE
 from flip_rl.errors import InputError
@@ -367,7 +367,7 @@ def run_task_parallel(
     The agent is called once per step on the stacked rows (workers×…); a row whose episode ends is reset
     at the next init state not handed out yet, or left out of the following steps (``"_step"`` mask)
     when none is left. ``seeds(i)`` → (policy seed, planner seed) of the episode at init state ``i``
-    (:meth:`~flip_rl.collectors.agent.ActingAgent.seed_row`). ``seconds`` is the episode's wall-clock
+    (:meth:`~flip_rl.agents.agent.ActingAgent.seed_row`). ``seconds`` is the episode's wall-clock
     time, shared with the episodes running beside it. ``on_episode(result)`` runs as each one ends.
     ``keep``: a dict that receives each episode's steps as ``keep[init_state]`` (TensorDict[T] of
     ``keep_keys``: the observation at each step and the action taken there)."""

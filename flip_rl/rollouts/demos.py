@@ -26,7 +26,6 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
 
-from flip_rl.collectors.ray_backend import check_backend, make_ray_collector, require_ray
 from flip_rl.config import CollectConfig, EnvConfig, load_config
 from flip_rl.data.hdf5 import append_libero_hdf5, demo_names, episode_from_rows, libero_header
 from flip_rl.data.schema import (
@@ -43,6 +42,7 @@ from flip_rl.envs.experts.base import ScriptedExpert
 from flip_rl.envs.fixtures import fixture_names, xml_with_fixture_poses
 from flip_rl.errors import InputError
 from flip_rl.io import remove_stale_temporaries
+from flip_rl.rollouts.ray_backend import check_backend, make_ray_collector, require_ray
 
 ExpertFactory = Callable[[str, int], ScriptedExpert]
 
@@ -193,11 +193,11 @@ def collect_task(
 
     ``start_states`` (id >= ``START_STATE_BASE`` -> (flattened MuJoCo state, fixture poses K×7)): start the
     expert from these states instead of LIBERO's init states, each tried once and without settle steps (e.g.
-    states a policy reached, mid-motion: :mod:`flip_rl.collectors.recovery`).
+    states a policy reached, mid-motion: :mod:`flip_rl.rollouts.recovery`).
 
     ``workers > 1`` runs that many env processes through TorchRL's ``MultiAsyncCollector`` (each with
     its own share of the init states); ``collect_cfg.backend="ray"`` runs ``workers`` Ray actors through
-    TorchRL's ``RayCollector`` instead (:mod:`flip_rl.collectors.ray_backend`). Episodes are re-rendered
+    TorchRL's ``RayCollector`` instead (:mod:`flip_rl.rollouts.ray_backend`). Episodes are re-rendered
     and written here, in this process.
     """
     from torchrl.collectors import Collector

@@ -29,9 +29,8 @@ from typing import Any
 import torch
 from tensordict import TensorDict, TensorDictBase
 
+from flip_rl.agents.agent import ActingAgent
 from flip_rl.checkpoint import read_meta
-from flip_rl.collectors.agent import ActingAgent
-from flip_rl.collectors.closed_loop import make_agent, make_agent_env, run_task, summarize
 from flip_rl.config import FlipConfig, load_config
 from flip_rl.data.schema import (
     ACTION,
@@ -48,6 +47,7 @@ from flip_rl.data.schema import (
 )
 from flip_rl.data.store import open_store
 from flip_rl.errors import InputError
+from flip_rl.evaluation.closed_loop import make_agent, make_agent_env, run_task, summarize
 from flip_rl.io import write_text_atomic
 from flip_rl.trainers.policy import policy_config_from_checkpoint
 

@@ -8,11 +8,11 @@ import pytest
 import torch
 from libero.libero.envs.env_wrapper import ControlEnv
 
-from flip_rl.collectors.demos import ExpertEnvFactory, collect_demos, expert_action_policy
 from flip_rl.config import CollectConfig, EnvConfig
 from flip_rl.data.hdf5 import load_episodes, validate_libero_hdf5
 from flip_rl.data.schema import PIXELS
 from flip_rl.envs.experts.base import ScriptedExpert
+from flip_rl.rollouts.demos import ExpertEnvFactory, collect_demos, expert_action_policy
 
 TASK = "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"
 SIZE = 16

@@ -5,9 +5,9 @@ from __future__ import annotations
 import pytest
 
 from flip_rl import cli
-from flip_rl.collectors import evaluation
 from flip_rl.config import load_config
 from flip_rl.errors import InputError
+from flip_rl.evaluation import evaluation
 from flip_rl.trainers import policy as policy_trainer
 
 

@@ -6,7 +6,7 @@ from tensordict.nn import TensorDictModuleBase
 from torchrl.data import Bounded, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase
 
-from flip_rl.collectors.agent import QUERY_POINTS, ActingAgent
+from flip_rl.agents.agent import QUERY_POINTS, ActingAgent
 from flip_rl.config import PolicyConfig
 from flip_rl.data.schema import HISTORY_PIXELS, LANGUAGE_EMBEDDING
 from flip_rl.modules.policy import PlanConditionedDiffusionPolicy, PolicyDims

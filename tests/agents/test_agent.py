@@ -1,13 +1,14 @@
 import pytest
 import torch
-from agent_fakes import CountingEnv, _agent, _policy, noisy_dp_agent
 from tensordict import TensorDict
 from torchrl.collectors import Collector
 from torchrl.envs import InitTracker, TransformedEnv
 
-from flip_rl.collectors.agent import ActingAgent
+from flip_rl.agents.agent import ActingAgent
 from flip_rl.data.schema import PIXELS, PROPRIO
 from flip_rl.errors import InputError
+
+from .agent_fakes import CountingEnv, _agent, _policy, noisy_dp_agent
 
 torch.set_num_threads(1)
 

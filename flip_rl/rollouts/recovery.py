@@ -12,7 +12,7 @@ shows (off-centre above the object, pressing on it, an empty grasp) and has lear
    was lifted (every object within ``lift_tolerance`` of its height at the episode's start) and after
    ``min_step``: approaches, misses, presses and empty grasps, not carries, which the expert's plan
    (pick, then place) cannot continue;
-3. the task's scripted expert runs from each takeover state (:func:`flip_rl.collectors.demos.collect_task`
+3. the task's scripted expert runs from each takeover state (:func:`flip_rl.rollouts.demos.collect_task`
    with ``start_states``); its successful episodes are written as LIBERO demos to ``out``
    (``init_state_id`` = ``START_STATE_BASE`` + a running index; ``takeover_of`` / ``takeover_step`` name
    the policy episode and step), ready for annotation into a store.
@@ -120,7 +120,7 @@ def run_policy_episodes(
     workers: int,
 ) -> tuple[list[dict[str, Any]], dict[int, Any]]:
     """One closed-loop episode of the policy per init state; (results, init state -> steps kept)."""
-    from flip_rl.collectors.closed_loop import _libero_agent_env, make_agent, run_task_parallel
+    from flip_rl.evaluation.closed_loop import _libero_agent_env, make_agent, run_task_parallel
 
     agent = make_agent(cfg, policy_ckpt, device=cfg.device)
     make_env = functools.partial(
@@ -151,8 +151,8 @@ def collect_recovery(
     workers: int = 1,
 ) -> dict[str, Any]:
     """The three steps of the module docstring for one task; returns a summary (also ``out/summary.json``)."""
-    from flip_rl.collectors.demos import collect_task
     from flip_rl.envs.libero import START_STATE_BASE
+    from flip_rl.rollouts.demos import collect_task
 
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)

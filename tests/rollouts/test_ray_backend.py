@@ -8,11 +8,11 @@ import sys
 import h5py
 import pytest
 
-from flip_rl.collectors.demos import collect_task
-from flip_rl.collectors.ray_backend import ray_init_config
 from flip_rl.config import CollectConfig, EnvConfig
 from flip_rl.data.hdf5 import validate_libero_hdf5
 from flip_rl.errors import InputError
+from flip_rl.rollouts.demos import collect_task
+from flip_rl.rollouts.ray_backend import ray_init_config
 
 TASK = "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"
 HAS_RAY = importlib.util.find_spec("ray") is not None

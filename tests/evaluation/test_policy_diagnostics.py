@@ -2,7 +2,6 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from flip_rl.collectors.policy_diagnostics import demo_model_samples, open_loop_errors
 from flip_rl.config import PolicyConfig
 from flip_rl.data.schema import (
     ACTION,
@@ -16,6 +15,7 @@ from flip_rl.data.schema import (
     STEP,
 )
 from flip_rl.errors import InputError
+from flip_rl.evaluation.policy_diagnostics import demo_model_samples, open_loop_errors
 from flip_rl.modules.policy import PlanConditionedDiffusionPolicy, PolicyDims
 from flip_rl.testing.stores import write_synthetic_store
 
@@ -124,7 +124,7 @@ class _PlaybackEnv:
 def test_acting_input_and_executed_actions_match_training(store):
     """Fed a demo's observations step by step, the agent hands its policy exactly the training sample of the
     frame it replans at, and executes that sample's actions in order (history, proprio and chunk aligned)."""
-    from flip_rl.collectors.agent import ActingAgent
+    from flip_rl.agents.agent import ActingAgent
 
     policy = _policy(store)
     eid = store.episode_ids("train")[0]
@@ -151,7 +151,7 @@ def test_acting_input_and_executed_actions_match_training(store):
 def test_between_demo_agreement_tells_a_seeing_policy_from_an_averaging_one(tmp_path):
     """Demos whose actions differ: a policy returning each demo's own actions correlates 1 with RMSE 0; one
     returning the demos' average chunk has RMSE equal to the demos' spread and no correlation."""
-    from flip_rl.collectors.policy_diagnostics import between_demo_agreement
+    from flip_rl.evaluation.policy_diagnostics import between_demo_agreement
 
     store = write_synthetic_store(tmp_path / "store", tasks=1, episodes_per_task=5, length=8, history=2)
     policy = _policy(store)

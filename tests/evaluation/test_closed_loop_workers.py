@@ -2,12 +2,13 @@
 
 import pytest
 import torch
-from agent_fakes import _agent, noisy_dp_agent
-from parallel_fakes import ActionSumEnvFactory, started
+from agents.agent_fakes import _agent, noisy_dp_agent
 
-from flip_rl.collectors.closed_loop import EPISODES_FILE, evaluate_closed_loop, read_episode_log
 from flip_rl.config import FlipConfig
 from flip_rl.errors import InputError
+from flip_rl.evaluation.closed_loop import EPISODES_FILE, evaluate_closed_loop, read_episode_log
+
+from .parallel_fakes import ActionSumEnvFactory, started
 
 torch.set_num_threads(1)
 
@@ -92,7 +93,7 @@ def test_bad_worker_counts_are_refused(tmp_path, workers):
 
 @pytest.mark.slow  # ~70 s on 2 busy cores: LIBERO envs in this process and in two workers
 def test_two_libero_workers_start_the_init_states_asked(tmp_path):
-    from flip_rl.collectors.agent import ActingAgent
+    from flip_rl.agents.agent import ActingAgent
     from flip_rl.envs.observations import PROPRIO_DIM
     from flip_rl.modules.policy import PlanConditionedDiffusionPolicy, PolicyDims
 

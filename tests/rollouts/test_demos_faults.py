@@ -7,11 +7,12 @@ from pathlib import Path
 
 import h5py
 import pytest
-from collect_kill_worker import TASK, collect_kwargs, install_fake_success
 
 from flip_rl.annotate.pipeline import hdf5_files
-from flip_rl.collectors.demos import collect_demos
 from flip_rl.data.hdf5 import _expand, load_episodes, validate_libero_hdf5
+from flip_rl.rollouts.demos import collect_demos
+
+from .collect_kill_worker import TASK, collect_kwargs, install_fake_success
 
 WORKER = Path(__file__).with_name("collect_kill_worker.py")
 

@@ -17,7 +17,7 @@ indices, its actions across demos against theirs (spread, RMSE, correlation per 
 differences that set a demo's first actions (where the object lies) are a few pixels; a policy that has
 not learnt to see them predicts the average action there, which the whole-demo error hardly shows.
 
-``follow_demo`` runs the :class:`~flip_rl.collectors.agent.ActingAgent` from the LIBERO init state the demo
+``follow_demo`` runs the :class:`~flip_rl.agents.agent.ActingAgent` from the LIBERO init state the demo
 started from and records, per step, the distance of the end effector (proprio ``ee_pos``, m) from the demo's
 at the same step, and the step where it first exceeds ``tolerance``.
 """
@@ -248,7 +248,7 @@ def follow_demo(
     Returns ``ee_distance`` (per step), ``departure_step`` (first step over ``tolerance``, or None),
     ``success`` and ``length``.
     """
-    from flip_rl.collectors.agent import ActingAgent
+    from flip_rl.agents.agent import ActingAgent
 
     info = store.episodes[int(episode_id)]
     rows = store.episode(int(episode_id))

@@ -7,13 +7,13 @@ import numpy as np
 import pytest
 from libero.libero.envs.env_wrapper import ControlEnv
 
-from flip_rl.collectors.demos import collect_task
-from flip_rl.collectors.recovery import first_lift_step, parse_ids, takeover_steps
 from flip_rl.config import CollectConfig, EnvConfig
 from flip_rl.data.schema import FIXTURE_POSE, SIM_STATE
 from flip_rl.envs.experts.base import ScriptedExpert
 from flip_rl.envs.libero import START_STATE_BASE, make_libero_env
 from flip_rl.errors import InputError
+from flip_rl.rollouts.demos import collect_task
+from flip_rl.rollouts.recovery import first_lift_step, parse_ids, takeover_steps
 
 TASK = "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"
 

@@ -15,10 +15,10 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from flip_rl.collectors.agent import ActingAgent
-from flip_rl.collectors.closed_loop import evaluate_closed_loop, make_agent_env
+from flip_rl.agents.agent import ActingAgent
 from flip_rl.config import FlipConfig
 from flip_rl.errors import InputError
+from flip_rl.evaluation.closed_loop import evaluate_closed_loop, make_agent_env
 from flip_rl.trainers import dispatch
 from flip_rl.trainers import policy as policy_trainer
 
@@ -35,7 +35,7 @@ def evaluate_policy(
 ) -> dict[str, Any]:
     """With a ``store``: :func:`flip_rl.trainers.policy.evaluate` (offline). Without one: the closed loop in
     LIBERO (``cfg.env.suite`` / ``tasks``, ``cfg.eval.episodes_per_task`` episodes from
-    ``cfg.eval.init_state_offset``), :func:`~flip_rl.collectors.closed_loop.evaluate_closed_loop`."""
+    ``cfg.eval.init_state_offset``), :func:`~flip_rl.evaluation.closed_loop.evaluate_closed_loop`."""
     if store is not None:
         return policy_trainer.evaluate(cfg, store, ckpt, out_dir=None if out_dir is None else str(out_dir))
     path = policy_trainer.checkpoint_path(ckpt)
@@ -81,7 +81,7 @@ def make_oracle_agent(cfg: FlipConfig, policy_ckpt: str | Path) -> ActingAgent:
 def evaluate_with_oracle_plans(
     cfg: FlipConfig, policy_ckpt: str | Path, out_dir: str | Path | None = None, **kwargs: Any
 ) -> dict[str, Any]:
-    """:func:`~flip_rl.collectors.closed_loop.evaluate_closed_loop` with :func:`make_oracle_agent`: each task's
+    """:func:`~flip_rl.evaluation.closed_loop.evaluate_closed_loop` with :func:`make_oracle_agent`: each task's
     env gets the planner attached and an :class:`~flip_rl.planners.oracle.OracleRecorder` (one env at a time:
     ``eval.workers`` must be 1). ``kwargs`` go to the closed loop (``suite``, ``tasks``, ``episodes``)."""
     from flip_rl.planners.oracle import OracleRecorder

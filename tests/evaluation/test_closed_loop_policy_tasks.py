@@ -2,12 +2,12 @@
 
 import pytest
 import torch
-from agent_fakes import _policy
+from agents.agent_fakes import _policy
 
 from flip_rl.checkpoint import CheckpointManager
-from flip_rl.collectors.closed_loop import check_policy_tasks, evaluate_closed_loop
 from flip_rl.config import FlipConfig
 from flip_rl.errors import InputError
+from flip_rl.evaluation.closed_loop import check_policy_tasks, evaluate_closed_loop
 from flip_rl.trainers import policy as policy_trainer
 
 torch.set_num_threads(1)

@@ -5,12 +5,12 @@ from __future__ import annotations
 from pathlib import Path
 
 import torch
-from agent_fakes import DIMS
+from agents.agent_fakes import DIMS
 from tensordict import TensorDict
 from torchrl.data import Bounded, Composite, NonTensor, Unbounded
 from torchrl.envs import EnvBase, InitTracker
 
-from flip_rl.collectors.closed_loop import AgentEnv
+from flip_rl.evaluation.closed_loop import AgentEnv
 
 
 class ActionSumEnv(EnvBase):
