@@ -55,6 +55,7 @@ from flip_rl.data.schema import (
 )
 from flip_rl.data.schema import PLAN_FLOW as PLANNER_FLOW
 from flip_rl.data.schema import PLAN_VIDEO as PLANNER_VIDEO
+from flip_rl.data.spec import DataSpec
 from flip_rl.errors import InputError
 from flip_rl.modules.blocks import (
     AdaLNZeroBlock,
@@ -90,8 +91,37 @@ class PolicyDims:
     action_dim: int = ACTION_DIM
 
     @classmethod
+    def from_spec(cls, spec: DataSpec, action_horizon: int = PolicyConfig.action_horizon) -> PolicyDims:
+        """The policy's view of a store's :class:`~flip_rl.data.spec.DataSpec` (what training builds from),
+        with the chunk length ``action_horizon`` (the config's ``policy.action_horizon``: a setting, as the
+        spec's ``history`` is). The plan is the store's flow tracks (L = ``spec.horizon``, K =
+        ``spec.num_points``); a spec without flow tracks or without a proprio width is an InputError."""
+        missing = [k for k in ("horizon", "num_points", "proprio_dim") if getattr(spec, k) is None]
+        if missing:
+            raise InputError(
+                f"policy dims: the data spec has no {missing[0]} (a store without "
+                f"{'episodes' if missing[0] == 'proprio_dim' else 'flow tracks'}): {spec}"
+            )
+        if isinstance(action_horizon, bool) or not isinstance(action_horizon, int) or action_horizon < 1:
+            raise InputError(f"policy dims: action_horizon={action_horizon!r}; expected an integer >= 1")
+        return cls(
+            history=spec.history,
+            views=spec.views,
+            image_size=spec.image_size,
+            proprio_dim=spec.proprio_dim,
+            embedding_dim=spec.embedding_dim,
+            plan_horizon=spec.horizon,
+            num_points=spec.num_points,
+            action_horizon=action_horizon,
+            action_dim=spec.action_dim,
+        )
+
+    @classmethod
     def from_sample(cls, td: TensorDictBase, flow_key: Any = ("flow", "points")) -> PolicyDims:
-        """Read the dims off a model-sample batch (layout of :mod:`flip_rl.data.schema`)."""
+        """The sample-based path: read the dims off a model-sample batch (layout of
+        :mod:`flip_rl.data.schema`; the plan under ``flow_key``), for data that comes without a store (tests,
+        benchmarks, hand-made batches). On a store's samples it agrees with :meth:`from_spec`, which the
+        library's training uses."""
         pix = td.get(HISTORY_PIXELS)
         if pix.dim() != 6:
             raise InputError(f"{HISTORY_PIXELS}: expected B×h×V×3×H×W, got shape {tuple(pix.shape)}")

@@ -24,6 +24,7 @@ from tqdm.auto import tqdm
 from flip_rl.checkpoint import checkpoint_dir
 from flip_rl.config import FlipConfig
 from flip_rl.data.schema import ACTION, ACTION_MASK, PROPRIO
+from flip_rl.data.spec import DataSpec
 from flip_rl.data.store import open_store
 from flip_rl.errors import InputError
 from flip_rl.io import write_text_atomic
@@ -167,8 +168,10 @@ def train(cfg: FlipConfig, store: Any, run_dir: str, progress: bool = True) -> d
     torch.manual_seed(cfg.seed)
     store = open_store(store, cfg)
     tc = _train_config(cfg)
-    probe = store.sample(1, split="train", generator=torch.Generator().manual_seed(cfg.seed))
-    dims = PolicyDims.from_sample(probe, cfg.policy.flow_key)
+    # the chunk length the store samples (open_store opens a path for cfg.policy.action_horizon)
+    ta = getattr(store, "action_horizon", cfg.policy.action_horizon)
+    spec = DataSpec.from_store(store, history=getattr(store, "history", cfg.data.history))
+    dims = PolicyDims.from_spec(spec, ta)
     policy = PlanConditionedDiffusionPolicy(cfg.policy, dims)
     set_normalizer_stats(policy, store, "train")
     low, high = policy.normalizer.low, policy.normalizer.high

@@ -272,3 +272,37 @@ def test_proprio_indices_pick_what_the_policy_reads():
     for bad in ([0, 9], [1, 1]):
         with pytest.raises(InputError, match="policy.proprio_indices"):
             _policy("dp", td=td, proprio_indices=bad)
+
+
+# -- PolicyDims: from a store's DataSpec (what training uses) and from a sample (the sample-based path) -----
+
+
+def test_policy_dims_from_spec_equals_from_sample_on_a_store(tmp_path):
+    from flip_rl.data.spec import DataSpec
+    from flip_rl.testing.stores import write_synthetic_store
+
+    store = write_synthetic_store(
+        tmp_path / "s", tasks=1, episodes_per_task=2, views=2, grid=3, horizon=5, history=2, action_horizon=6
+    )
+    sample = store.sample(2, split="train", generator=torch.Generator().manual_seed(0))
+    dims = PolicyDims.from_spec(DataSpec.from_store(store), store.action_horizon)
+    assert dims == PolicyDims.from_sample(sample)
+    assert (dims.history, dims.views, dims.plan_horizon, dims.num_points, dims.action_horizon) == (
+        2,
+        2,
+        5,
+        9,
+        6,
+    )
+
+
+def test_policy_dims_from_a_spec_without_flows_or_with_a_bad_horizon_is_an_input_error():
+    from flip_rl.data.spec import DataSpec
+
+    meta = {"image_size": 32, "views": 1, "embedding_dim": 16, "proprio_dim": 9}
+    with pytest.raises(InputError, match="no horizon"):
+        PolicyDims.from_spec(DataSpec.from_meta(meta, 2, flows=False))
+    spec = DataSpec.from_meta({**meta, "grid": 2, "horizon": 3}, 2)
+    assert PolicyDims.from_spec(spec).action_horizon == PolicyConfig.action_horizon
+    with pytest.raises(InputError, match="action_horizon=0"):
+        PolicyDims.from_spec(spec, 0)

@@ -29,6 +29,16 @@ class FakeClipStore:
             self.pool[ACTION_MASK][:, -mask_tail:] = False
             self.pool[ACTION][:, -mask_tail:] = 100.0  # padding must not enter the statistics
         self.n, self.n_val = n, n_val
+        # what a ClipStore says of its samples (the trainer builds the policy's dims from its DataSpec)
+        self.meta = {
+            "image_size": 32,
+            "views": 2,
+            "grid": 4,
+            "horizon": 4,
+            "embedding_dim": 16,
+            "proprio_dim": 9,
+        }
+        self.history, self.action_horizon = 2, 16
 
     def episode_ids(self, split="train"):
         ids = list(range(self.n))
