@@ -7,6 +7,7 @@ pytest.importorskip("flip_rl.modules.dynamics")
 pytest.importorskip("flip_rl.data.store")
 
 from flip_rl.cli import main  # noqa: E402
+from flip_rl.data.spec import DataSpec  # noqa: E402
 from flip_rl.planners.factory import WorldShapes  # noqa: E402
 from flip_rl.planners.long_horizon import compare, evaluate_long_horizon, format_summary  # noqa: E402
 from flip_rl.testing.stores import write_synthetic_store  # noqa: E402
@@ -26,7 +27,7 @@ def test_long_horizon_eval_writes_metrics_and_videos(store, tmp_path):
     torch.set_num_threads(1)
     cfg = tiny_config()
     cfg.planner.beams, cfg.planner.candidates = 2, 2
-    shapes = WorldShapes.from_store_meta(store.meta, cfg.data.history)
+    shapes = WorldShapes.from_spec(DataSpec.from_store(store, history=cfg.data.history))
     wm = random_world_model(shapes, cfg)
     res = evaluate_long_horizon(wm, store, cfg, episodes=1, out_dir=tmp_path, progress=False)
     ep = res["episodes"][0]
@@ -58,9 +59,13 @@ def test_compare_is_perfect_on_the_real_video():
     assert out["overall"]["psnr"] == 100.0 and out["overall"]["latent_l2"] == 0.0
 
 
-def test_cli_plan_reports_a_missing_checkpoint_dir(tmp_path, store, capsys):
-    code = main(["plan", "--ckpt-dir", str(tmp_path / "nope"), "--store", str(store.path), "--episodes", "1"])
+def test_cli_long_horizon_reports_a_missing_checkpoint_dir(tmp_path, store, capsys):
+    code = main(
+        ["long-horizon", "--ckpt-dir", str(tmp_path / "nope"), "--store", str(store.path), "--episodes", "1"]
+    )
     assert code == 2 and "--ckpt-dir" in capsys.readouterr().err
     (tmp_path / "run").mkdir()
-    code = main(["plan", "--ckpt-dir", str(tmp_path / "run"), "--store", str(store.path), "--episodes", "1"])
+    code = main(
+        ["long-horizon", "--ckpt-dir", str(tmp_path / "run"), "--store", str(store.path), "--episodes", "1"]
+    )
     assert code == 2 and "action/" in capsys.readouterr().err
