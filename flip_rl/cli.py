@@ -21,7 +21,7 @@ _HANDLERS: dict[str, str] = {
     "train": "flip_rl.trainers.dispatch:cli_train",
     "eval": "flip_rl.evaluation.evaluation:cli_eval",
     "viz": "flip_rl.viz.dispatch:cli_viz",
-    "plan": "flip_rl.planners.long_horizon:cli_plan",
+    "long-horizon": "flip_rl.planners.long_horizon:cli_long_horizon",
     "finetune": "flip_rl.rollouts.finetune:cli_finetune",
     "recover": "flip_rl.rollouts.recovery:cli_recover",
     "verify": "flip_rl.data.store:cli_verify",
@@ -104,8 +104,10 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--ckpt", default=None)
     p.add_argument("--out", required=True, help="output .mp4 or .png")
 
-    # -- plan -------------------------------------------------------------------------------------
-    p = sub.add_parser("plan", help="long-horizon planning from held-out demos, compared with the real video")
+    # -- long-horizon -----------------------------------------------------------------------------
+    p = sub.add_parser(
+        "long-horizon", help="long-horizon video plans from held-out demos, compared with the real video"
+    )
     p.add_argument("--ckpt-dir", required=True)
     p.add_argument("--store", required=True)
     p.add_argument("--episodes", type=int, default=2)

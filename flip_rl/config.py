@@ -471,7 +471,7 @@ class EvalConfig:
     # steps on tasks 0/1, and each 8 steps cost a planning call, so 400 keeps an episode to minutes on a CPU
     max_episode_steps: int = 400
     video: bool = True
-    plan_episodes: int = 2  # held-out demos of the long-horizon generation eval (`flip-rl plan`)
+    plan_episodes: int = 2  # held-out demos of the long-horizon generation eval (`flip-rl long-horizon`)
     # env worker processes of the closed loop (1: episodes one after another in this process; N: N LIBERO
     # envs stepped at once, the agent batched over them; outcomes do not depend on it)
     workers: int = 1

@@ -4,4 +4,4 @@
 preset: tiny
 # the stages to run, in order; finished stages are skipped on a rerun (delete run_dir/stages/<stage>.json to redo)
 stages: [collect, annotate, train_autoencoder, train_action, train_dynamics, train_value, train_policy,
-  evaluate_modules, plan, eval, report]
+  evaluate_modules, long_horizon, eval, report]

@@ -1,4 +1,4 @@
-"""FLIP on LIBERO, end to end: collect → annotate → train the five modules → plan → evaluate → report.
+"""FLIP on LIBERO, end to end: collect → annotate → train the five modules → long horizon → evaluate → report.
 
     python recipes/flip_libero.py                                   # tiny preset, CPU only
     python recipes/flip_libero.py preset=paper data.hdf5=/data/libero_10   # official LIBERO files, GPU
@@ -26,6 +26,10 @@ from flip_rl.io import write_text_atomic
 
 RECIPE_CONFIG = Path(__file__).with_name("config.yaml")
 
+# stages renamed since a run was made: new name -> old name. A run dir written before the rename holds
+# stages/<old>.json, which counts as the finished stage; the old name is refused on the command line.
+RENAMED_STAGES = {"long_horizon": "plan"}
+
 
 class Run:
     """The run directory and the bookkeeping of finished stages."""
@@ -46,8 +50,17 @@ class Run:
     def module_dir(self, name: str) -> Path:
         return self.dir / name
 
-    def done(self, stage: str) -> dict[str, Any] | None:
+    def stage_file(self, stage: str) -> Path:
+        """``stages/<stage>.json``, or the file of the stage's old name where only that one exists."""
         path = self.stages_dir / f"{stage}.json"
+        if not path.exists() and stage in RENAMED_STAGES:
+            old = self.stages_dir / f"{RENAMED_STAGES[stage]}.json"
+            if old.exists():
+                return old
+        return path
+
+    def done(self, stage: str) -> dict[str, Any] | None:
+        path = self.stage_file(stage)
         return json.loads(path.read_text()) if path.exists() else None
 
     def finish(self, stage: str, result: dict[str, Any]) -> None:
@@ -129,7 +142,8 @@ def stage_evaluate_modules(run: Run) -> dict[str, Any]:
     return {"where": str(run.dir), "made": made, **out}
 
 
-def stage_plan(run: Run) -> dict[str, Any]:
+def stage_long_horizon(run: Run) -> dict[str, Any]:
+    """Long-horizon video plans of the world model from held-out demos, scored against the real video."""
     from flip_rl.data.store import ClipStore
     from flip_rl.planners.factory import load_world_model
     from flip_rl.planners.long_horizon import evaluate_long_horizon
@@ -210,7 +224,7 @@ STAGES: dict[str, Callable[[Run], dict[str, Any]]] = {
     "train_value": _train_stage("value"),
     "train_policy": _train_stage("policy"),
     "evaluate_modules": stage_evaluate_modules,
-    "plan": stage_plan,
+    "long_horizon": stage_long_horizon,
     "eval": stage_eval,
     "report": stage_report,
 }
@@ -235,6 +249,10 @@ def parse_args(argv: list[str]) -> tuple[FlipConfig, list[str]]:
     cfg = load_config(preset, overrides)
     if preset != "tiny" and not any(o.startswith("run_dir=") for o in overrides):
         cfg.run_dir = f"runs/{preset}"
+    renamed = {old: new for new, old in RENAMED_STAGES.items()}
+    for s in stages:
+        if s in renamed:
+            raise InputError(f"stage {s!r} is now called {renamed[s]!r}; expected some of {list(ALL_STAGES)}")
     unknown = [s for s in stages if s not in ALL_STAGES]
     if unknown:
         raise InputError(f"unknown stage(s) {unknown}; expected some of {list(ALL_STAGES)}")
@@ -339,7 +357,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"flip_libero: preset={cfg.preset} run_dir={run.dir} stages={stages}")
     for stage in stages:
         if run.done(stage) is not None:
-            print(f"[{stage}] done already, skipped ({run.stages_dir / (stage + '.json')})")
+            print(f"[{stage}] done already, skipped ({run.stage_file(stage)})")
             continue
         if stage not in STAGES:
             print(f"[{stage}] not available in this version of the recipe, skipped")

@@ -1,6 +1,6 @@
 """Long-horizon generation eval: plan from the first frame of held-out demos, compare with the real video.
 
-``flip-rl plan --ckpt-dir RUN --store STORE --episodes N`` (RUN holds action/, dynamics/, value/):
+``flip-rl long-horizon --ckpt-dir RUN --store STORE --episodes N`` (RUN holds action/, dynamics/, value/):
 for each of N held-out (val) episodes, start from its first frame (the history padded with it, as in
 training), plan H = ceil((T - 1) / L) steps (capped by ``planner.max_plan_steps``) so the video plan
 covers the demo, and score the plan's frames against the demo's frames 1 .. H·L (the last clip cut at
@@ -205,8 +205,8 @@ def format_summary(summary: dict[str, dict[str, float]]) -> str:
     return "\n".join(lines)
 
 
-def cli_plan(args: argparse.Namespace) -> int:
-    """``flip-rl plan --ckpt-dir RUN --store STORE --episodes N [--out DIR] [--preset P] [k=v ...]``."""
+def cli_long_horizon(args: argparse.Namespace) -> int:
+    """``flip-rl long-horizon --ckpt-dir RUN --store STORE --episodes N [--out DIR] [--preset P] [k=v ...]``."""
     cfg = load_config(args.preset, list(args.overrides))
     apply_threads(cfg)
     if args.episodes < 1:

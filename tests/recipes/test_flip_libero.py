@@ -117,7 +117,7 @@ def test_recipe_end_to_end_artifacts(small_run):
     report = (run_dir / "report.md").read_text()
     for heading in ("## Stages", "## Training curves", "## Metrics", "## Pictures", "## Videos"):
         assert heading in report, heading
-    for stage in ("train_action", "evaluate_modules", "plan", "eval"):
+    for stage in ("train_action", "evaluate_modules", "long_horizon", "eval"):
         assert f"### {stage}" in report, stage
     import imageio.v3 as iio
 
@@ -258,3 +258,35 @@ def test_recipe_run_dir_of_another_config_is_refused(tmp_path, capsys):
     del saved["threads"]
     (run_dir / "config.json").write_text(json.dumps(saved))
     assert recipe.main([f"run_dir={run_dir}", "stages=[]"]) == 0
+
+
+def test_recipe_refuses_the_old_stage_name_naming_the_new_one(tmp_path, capsys):
+    """The stage ``plan`` is now ``long_horizon``: asking for it is one error line naming the new name."""
+    recipe = _load_recipe()
+    assert "long_horizon" in recipe.ALL_STAGES and "plan" not in recipe.ALL_STAGES
+    run_dir = tmp_path / "run"
+    assert recipe.main([f"run_dir={run_dir}", "stages=[plan,eval]"]) == 2
+    err = capsys.readouterr().err
+    assert "'plan' is now called 'long_horizon'" in err and len(err.strip().splitlines()) == 1, err
+    assert not run_dir.exists()
+
+
+def test_run_dir_of_the_old_stage_name_counts_it_finished(tmp_path, capsys):
+    """A run dir written before the rename holds ``stages/plan.json``: the long_horizon stage is done there
+    (not rerun), and a ``stages/long_horizon.json`` beside it wins."""
+    recipe = _load_recipe()
+    run_dir = tmp_path / "run"
+    assert recipe.main([f"run_dir={run_dir}", "stages=[]"]) == 0  # the run dir of this config
+    (run_dir / "stages").mkdir()
+    old = {"where": str(run_dir / "plan_eval"), "made": "long-horizon plans of 1 held-out episode(s)"}
+    (run_dir / "stages" / "plan.json").write_text(json.dumps(old))
+    run = recipe.Run(recipe.parse_args([f"run_dir={run_dir}"])[0])
+    assert run.done("long_horizon") == old and run.stage_file("long_horizon").name == "plan.json"
+    assert run.done("eval") is None
+    assert recipe.main([f"run_dir={run_dir}", "stages=[long_horizon]"]) == 0  # would fail: no world model
+    out = capsys.readouterr().out
+    assert "[long_horizon] done already, skipped" in out and "plan.json" in out
+    assert not (run_dir / "stages" / "long_horizon.json").exists()
+    new = {"where": "elsewhere", "made": "rerun"}
+    (run_dir / "stages" / "long_horizon.json").write_text(json.dumps(new))
+    assert run.done("long_horizon") == new

@@ -14,7 +14,7 @@ def test_report_has_tables_curves_and_media(tmp_path):
         json.dumps({"where": "x", "seconds": 1.5, "steps": 7})
     )
     table = {"summary": {"flip": {"psnr": 20.5, "ssim": 0.7}, "flip_nv": {"psnr": 19.0, "ssim": 0.6}}}
-    (tmp_path / "stages" / "plan.json").write_text(json.dumps({"where": "p", **table}))
+    (tmp_path / "stages" / "long_horizon.json").write_text(json.dumps({"where": "p", **table}))
     logger = get_logger("csv", logger_name=str(tmp_path / "action" / "logs"), experiment_name="action")
     for i in range(5):
         logger.log_scalar("train/loss", 1.0 / (i + 1), step=i)
