@@ -41,7 +41,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(1)
     from flip_rl.config import load_config
     from flip_rl.evaluation.closed_loop import evaluate_closed_loop, make_agent
-    from flip_rl.evaluation.evaluation import world_model_dir_of
+    from flip_rl.evaluation.dispatch import world_model_dir_of
     from flip_rl.testing.agents import random_dp_agent
 
     cfg = load_config(args.preset)

@@ -36,6 +36,7 @@ from torch.utils.flop_counter import FlopCounterMode
 
 from flip_rl.config import FlipConfig, load_config
 from flip_rl.data.schema import HISTORY_PIXELS, LANGUAGE_EMBEDDING
+from flip_rl.data.spec import DataSpec
 from flip_rl.planners.beam_search import PLAN_VIDEOS, BeamSearchPlanner
 from flip_rl.planners.factory import WorldShapes, load_world_model, make_world_model_env
 from flip_rl.planners.loop_planner import LoopBeamSearchPlanner
@@ -173,7 +174,7 @@ def build(args: argparse.Namespace, cfg: FlipConfig) -> tuple[FlipWorldModelEnv,
         wm = None
         source = f"randomly initialised modules of the {args.preset} preset (timings hold, PSNR does not)"
     if store is not None:
-        shapes = WorldShapes.from_store_meta(store.meta, cfg.data.history)
+        shapes = WorldShapes.from_spec(DataSpec.from_store(store, history=cfg.data.history))
     else:
         shapes = WorldShapes(
             history=cfg.data.history,

@@ -16,10 +16,8 @@ file carries a crc32 of its tensors in its header (``optim.pt``'s is in meta.jso
 is one :class:`CheckpointError` naming it, and so are weights that do not fit the config in meta.json.
 
 A load checked against a config record compares what defines the network only: the record as seen through
-``net_view`` (:func:`flip_rl.config.net_record`, which the trainers pass: a module section cut to its ``net``
-fields), so a changed evaluation, loss or training setting never blocks a load. This module sits beside
-:mod:`flip_rl.config` in the import layers and does not know the fields' lifetimes itself: without a
-``net_view`` the whole record is compared.
+``net_view`` (by default :func:`flip_rl.config.net_record`: each module section cut to its ``net`` fields),
+so a changed evaluation, loss or training setting never blocks a load.
 """
 
 from __future__ import annotations
@@ -36,6 +34,7 @@ from safetensors import safe_open
 from safetensors.torch import save_file
 from torch import nn
 
+from flip_rl.config import net_record
 from flip_rl.errors import InputError
 from flip_rl.io import atomic_dir, describe_io_error, write_text_atomic
 
@@ -138,7 +137,7 @@ class CheckpointManager:
         directory: str | Path,
         config: Mapping[str, Any] | None = None,
         keep: int = 2,
-        net_view: RecordView | None = None,
+        net_view: RecordView = net_record,
     ):
         self.directory = Path(directory)
         self.config = dict(config or {})
@@ -252,13 +251,13 @@ def load_checkpoint(
     expected_config: Mapping[str, Any] | None = None,
     map_location: str | torch.device = "cpu",
     *,
-    net_view: RecordView | None = None,
+    net_view: RecordView = net_record,
 ) -> dict[str, Any]:
     """Load a checkpoint directory into ``modules``; raise :class:`CheckpointError` naming any mismatch.
 
     With ``expected_config``, the checkpoint's config record must match it in what ``net_view`` keeps of
-    both (:func:`flip_rl.config.net_record`: the ``net`` fields of each module section, the other entries
-    whole; None: the whole record): a difference there is one :class:`CheckpointError` naming each key.
+    both (default :func:`flip_rl.config.net_record`: the ``net`` fields of each module section, the other
+    entries whole; ``dict``: the whole record): a difference there is one :class:`CheckpointError` naming each key.
     Other differences (evaluation, loss, training settings) are no error; :func:`config_mismatches` of the
     returned ``meta["config"]`` and ``expected_config`` lists them."""
     path = Path(path)
@@ -266,16 +265,11 @@ def load_checkpoint(
         path = path / (path / "latest").read_text().strip()
     meta = read_meta(path)
     if expected_config is not None:
-        view = net_view or dict
-        diffs = config_mismatches(view(meta.get("config", {})), view(expected_config))
+        diffs = config_mismatches(net_view(meta.get("config", {})), net_view(expected_config))
         if diffs:
-            what = (
-                "network (evaluation, loss and training settings may change; these may not)"
-                if net_view is not None
-                else "configuration"
-            )
             raise CheckpointError(
-                f"{path}: checkpoint was written for another {what}:\n  " + "\n  ".join(diffs)
+                f"{path}: checkpoint was written for another network (evaluation, loss and training settings "
+                "may change; these may not):\n  " + "\n  ".join(diffs)
             )
     weights = path / WEIGHTS
     tensors = read_weights(weights, map_location)

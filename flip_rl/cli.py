@@ -19,7 +19,7 @@ _HANDLERS: dict[str, str] = {
     "import": "flip_rl.data.hdf5:cli_import",
     "annotate": "flip_rl.annotate.pipeline:cli_annotate",
     "train": "flip_rl.trainers.dispatch:cli_train",
-    "eval": "flip_rl.evaluation.evaluation:cli_eval",
+    "eval": "flip_rl.evaluation.dispatch:cli_eval",
     "viz": "flip_rl.viz.dispatch:cli_viz",
     "long-horizon": "flip_rl.planners.long_horizon:cli_long_horizon",
     "finetune": "flip_rl.rollouts.finetune:cli_finetune",

@@ -420,7 +420,7 @@ def net_record(record: Mapping[str, Any]) -> dict[str, Any]:
     :data:`MODULE_CONFIGS`) cut to its ``net`` fields; the other entries (shapes, dims, the autoencoder
     architecture) as they are. Keys a section holds that its config class no longer has are kept, so they
     still differ; ``loss`` / ``train`` / ``eval`` fields, stored by older records or not, are dropped. What a
-    resume or a checkpoint load compares (``flip_rl.checkpoint.load_checkpoint(..., net_view=net_record)``)."""
+    resume or a checkpoint load compares (``flip_rl.checkpoint.load_checkpoint``'s default view)."""
     out = dict(record)
     for name, cls in MODULE_CONFIGS.items():
         if isinstance(record.get(name), Mapping):

@@ -13,7 +13,6 @@ import dataclasses
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
 import torch
 from tensordict import TensorDictBase
@@ -47,11 +46,6 @@ class WorldShapes:
         return cls(
             spec.history, spec.views, spec.image_size, spec.horizon, spec.num_points, spec.embedding_dim
         )
-
-    @classmethod
-    def from_store_meta(cls, meta: dict[str, Any], history: int) -> WorldShapes:
-        """From a clip store's ``meta`` (image_size, views, grid, horizon, embedding_dim); InputError if not."""
-        return cls.from_spec(DataSpec.from_meta(meta, history))
 
 
 def _module_dir(ckpt_dir: Path, name: str) -> Path:

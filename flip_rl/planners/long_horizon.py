@@ -28,6 +28,7 @@ from tqdm import tqdm
 
 from flip_rl.config import FlipConfig, apply_threads, load_config
 from flip_rl.data.schema import FLOW_POINTS, HISTORY_PIXELS, LANGUAGE_EMBEDDING, PIXELS, TASK_INDEX
+from flip_rl.data.spec import DataSpec
 from flip_rl.data.store import ClipStore
 from flip_rl.errors import InputError
 from flip_rl.io import write_text_atomic
@@ -125,7 +126,7 @@ def evaluate_long_horizon(
     progress: bool = True,
 ) -> dict[str, Any]:
     """Run the eval (module docstring) on ``episodes`` held-out episodes; returns the metrics dict."""
-    shapes = WorldShapes.from_store_meta(store.meta, cfg.data.history)
+    shapes = WorldShapes.from_spec(DataSpec.from_store(store, history=cfg.data.history))
     env = make_world_model_env(wm, shapes, seed=cfg.planner.seed)
     eids = store.episode_ids("val")[:episodes] or store.episode_ids()[:episodes]
     if not eids:

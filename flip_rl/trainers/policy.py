@@ -219,7 +219,7 @@ def evaluate(cfg: FlipConfig, store: Any, ckpt: str | Path, out_dir: str | None 
     Masked action MSE on held-out chunks for each DDIM step count of ``eval_steps_sweep`` (and
     ``inference_steps``), against the mean-action baseline; writes ``out_dir/policy_eval.json``. The closed
     loop in LIBERO is :func:`flip_rl.evaluation.closed_loop.evaluate_closed_loop` (``flip-rl eval policy``
-    without ``--store``, through :func:`flip_rl.evaluation.evaluation.evaluate_policy`).
+    without ``--store``, through :func:`flip_rl.evaluation.dispatch.evaluate_policy`).
     """
     if store is None:
         raise InputError(

@@ -34,7 +34,7 @@ from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
 from tqdm.auto import tqdm
 
 from flip_rl.checkpoint import CheckpointManager, config_mismatches
-from flip_rl.config import TrainConfig, net_record
+from flip_rl.config import TrainConfig
 from flip_rl.errors import InputError
 from flip_rl.trainers.distributed import barrier, init_distributed
 
@@ -176,7 +176,7 @@ class Trainer:
         scaled = self.amp_dtype is torch.float16 and self.device.type in ("cuda", "cpu")
         self.scaler = torch.amp.GradScaler("cuda" if self.device.type == "cuda" else "cpu", enabled=scaled)
         self.ckpt = CheckpointManager(
-            self.run_dir / "ckpt", config=dict(config or {}), keep=cfg.keep_checkpoints, net_view=net_record
+            self.run_dir / "ckpt", config=dict(config or {}), keep=cfg.keep_checkpoints
         )
         self.step = 0
         self.resume_changes: list[str] = []  # loss / train / eval settings that differ from the resumed ones

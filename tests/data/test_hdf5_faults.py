@@ -1,6 +1,6 @@
 """SIGKILL inside an atomic HDF5 append (the write path of `flip-rl collect`, without LIBERO): the file keeps
 its complete episodes, the temporary copy is never listed as data, and appending goes on after clean-up.
-(The same through a real `collect` run: tests/collectors/test_demos_faults.py.)"""
+(The same through a real `collect` run: tests/rollouts/test_demos_faults.py.)"""
 
 from __future__ import annotations
 

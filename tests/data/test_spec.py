@@ -118,7 +118,6 @@ def test_the_trainers_and_planners_shapes_agree_with_the_spec(store) -> None:
         pixels.shape[-1],
     )
     world = WorldShapes.from_spec(spec)
-    assert world == WorldShapes.from_store_meta(store.meta, history=spec.history)
     assert dataclasses.asdict(world) == {
         k: getattr(spec, k)
         for k in ("history", "views", "image_size", "horizon", "num_points", "embedding_dim")

@@ -20,11 +20,6 @@ def test_shapes_from_spec_of_a_store(tmp_path):
     assert shapes == WorldShapes(history=2, views=2, image_size=32, horizon=5, num_points=9, embedding_dim=16)
 
 
-def test_the_old_from_store_meta_wrapper_agrees_with_from_spec():
-    meta = {"image_size": 64, "views": 2, "grid": 8, "horizon": 8, "embedding_dim": 384}
-    assert WorldShapes.from_store_meta(meta, history=2) == WorldShapes.from_spec(DataSpec.from_meta(meta, 2))
-
-
 def test_load_world_model_names_the_missing_module(tmp_path):
     (tmp_path / "action").mkdir()
     pytest.importorskip("flip_rl.trainers.dynamics")

@@ -63,31 +63,29 @@ def _policy_record(**policy):
     ids=["eval", "train"],
 )
 def test_a_changed_eval_or_train_setting_loads(tmp_path, changed):
-    from flip_rl.config import TrainConfig, net_record
+    from flip_rl.config import TrainConfig
 
     model = nn.Linear(3, 2)
-    CheckpointManager(tmp_path, config=_policy_record(), net_view=net_record).save(1, {"model": model})
+    CheckpointManager(tmp_path, config=_policy_record()).save(1, {"model": model})
     if "train" in changed:
         changed = {"train": TrainConfig(**changed["train"])}
     expected = _policy_record(**changed)
     other = nn.Linear(3, 2)
-    meta = load_checkpoint(tmp_path, {"model": other}, expected_config=expected, net_view=net_record)
+    meta = load_checkpoint(tmp_path, {"model": other}, expected_config=expected)
     torch.testing.assert_close(other.weight, model.weight)
     assert meta["step"] == 1
-    mgr = CheckpointManager(tmp_path, config=expected, net_view=net_record)
+    mgr = CheckpointManager(tmp_path, config=expected)
     assert mgr.load({"model": nn.Linear(3, 2)})["step"] == 1  # check_config=True
-    # without the net view the whole record is compared, as before
+    # a view of the whole record compares every setting
     with pytest.raises(CheckpointError, match="policy.(inference_steps|train.lr)"):
-        load_checkpoint(tmp_path, {"model": nn.Linear(3, 2)}, expected_config=expected)
+        load_checkpoint(tmp_path, {"model": nn.Linear(3, 2)}, expected_config=expected, net_view=dict)
 
 
 def test_a_changed_net_field_is_refused_naming_it_and_only_it(tmp_path):
-    from flip_rl.config import net_record
-
     CheckpointManager(tmp_path, config=_policy_record()).save(1, {"model": nn.Linear(3, 2)})
     expected = _policy_record(hidden=32, inference_steps=3)
     with pytest.raises(CheckpointError, match=r"policy\.hidden: checkpoint has 96, expected 32") as e:
-        load_checkpoint(tmp_path, {"model": nn.Linear(3, 2)}, expected_config=expected, net_view=net_record)
+        load_checkpoint(tmp_path, {"model": nn.Linear(3, 2)}, expected_config=expected)
     assert "inference_steps" not in str(e.value)
     with pytest.raises(CheckpointError, match=r"policy\.hidden"):
-        CheckpointManager(tmp_path, config=expected, net_view=net_record).load({"model": nn.Linear(3, 2)})
+        CheckpointManager(tmp_path, config=expected).load({"model": nn.Linear(3, 2)})

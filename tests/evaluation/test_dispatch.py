@@ -7,7 +7,7 @@ import pytest
 from flip_rl import cli
 from flip_rl.config import load_config
 from flip_rl.errors import InputError
-from flip_rl.evaluation import evaluation
+from flip_rl.evaluation import dispatch as evaluation
 from flip_rl.trainers import policy as policy_trainer
 
 

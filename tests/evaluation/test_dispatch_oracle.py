@@ -11,7 +11,7 @@ from flip_rl import cli
 from flip_rl.checkpoint import CheckpointManager
 from flip_rl.config import PolicyConfig, load_config
 from flip_rl.errors import InputError
-from flip_rl.evaluation import evaluation
+from flip_rl.evaluation import dispatch as evaluation
 from flip_rl.modules.policy import PlanConditionedDiffusionPolicy, PolicyDims
 
 DIMS = PolicyDims(
