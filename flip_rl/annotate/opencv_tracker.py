@@ -15,7 +15,7 @@ import torch
 from tensordict import TensorDict
 
 from flip_rl.annotate.grid import query_grid
-from flip_rl.annotate.tracker import check_frames, check_horizon, tracks_td
+from flip_rl.annotate.tracks import check_frames, check_horizon, tracks_td
 from flip_rl.errors import InputError
 
 _PRESETS = {

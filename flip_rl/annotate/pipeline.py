@@ -21,12 +21,15 @@ from typing import Any
 import cv2
 import numpy as np
 import torch
+from tensordict import TensorDict
 from tqdm import tqdm
 
 from flip_rl.annotate.tracker import make_tracker
 from flip_rl.config import AnnotateConfig, DataConfig
+from flip_rl.data.hdf5 import HDF5FormatError, load_episodes, read_model_file, validate_libero_hdf5
 from flip_rl.data.schema import FLOW_POINTS, FLOW_VISIBLE, PIXELS, SIM_STATE
 from flip_rl.data.store import ClipStore
+from flip_rl.envs.replay import StateRenderer
 from flip_rl.errors import InputError
 
 VIDEO_VIEW = "video"
@@ -107,8 +110,6 @@ def _annotate_hdf5(
     image_size: int | None,
     progress: bool,
 ) -> AnnotateReport:
-    from flip_rl.data.hdf5 import HDF5FormatError, load_episodes, read_model_file, validate_libero_hdf5
-
     data = data or DataConfig()
     report = AnnotateReport()
     files = hdf5_files(paths)
@@ -153,8 +154,6 @@ def _annotate_hdf5(
             if cfg.tracker == "sim":
                 key = (Path(summary.bddl_file_name).name, size, tuple(views))
                 if key not in renderers:
-                    from flip_rl.envs.replay import StateRenderer
-
                     renderers[key] = StateRenderer.from_env_args(
                         summary.bddl_file_name,
                         summary.env_args,
@@ -278,8 +277,6 @@ def _annotate_video(
     *,
     image_size: int | None,
 ) -> AnnotateReport:
-    from tensordict import TensorDict
-
     if cfg.tracker == "sim":
         raise InputError("--tracker sim needs simulator states; a plain --video needs opencv or cotracker")
     if not language:

@@ -24,7 +24,7 @@ from tensordict import TensorDict
 from tqdm import tqdm
 
 from flip_rl.annotate.grid import query_grid
-from flip_rl.annotate.tracker import check_frames, check_horizon, future_index, tracks_td
+from flip_rl.annotate.tracks import check_frames, check_horizon, future_index, tracks_td
 from flip_rl.errors import InputError
 
 

@@ -35,6 +35,7 @@ import h5py
 import numpy as np
 import torch
 from tensordict import TensorDict
+from tqdm import tqdm
 
 from flip_rl.data.schema import (
     ACTION,
@@ -47,7 +48,9 @@ from flip_rl.data.schema import (
     STEP,
     SUCCESS,
 )
+from flip_rl.envs.libero_tasks import find_task_by_bddl
 from flip_rl.envs.observations import PROPRIO_DIM, lowdim_from_proprio, proprio_from_lowdim
+from flip_rl.envs.replay import StateRenderer
 from flip_rl.errors import InputError
 from flip_rl.io import atomic_path
 
@@ -432,8 +435,6 @@ def validate_libero_hdf5(path: str | os.PathLike) -> FileSummary:
 
 
 def _task_of(bddl_file_name: str) -> dict[str, Any]:
-    from flip_rl.envs.libero_tasks import find_task_by_bddl
-
     try:
         task = find_task_by_bddl(bddl_file_name)
     except Exception:  # noqa: BLE001 - unknown task: leave suite/task out of meta
@@ -477,8 +478,6 @@ def load_episodes(
     rerender = want_size != summary.image_size or any(v not in summary.views for v in want_views)
     renderer = None
     if rerender:
-        from flip_rl.envs.replay import StateRenderer
-
         cache = renderers if renderers is not None else {}
         ckey = (Path(summary.bddl_file_name).name, tuple(want_views))
         if ckey not in cache:
@@ -651,8 +650,6 @@ def import_file(
 
 def cli_import(args: argparse.Namespace) -> int:
     """``flip-rl import PATH... --out DIR [--image-size N] [--views ...] [--max-episodes N]``."""
-    from tqdm import tqdm
-
     files = _expand(args.paths)
     if not files:
         raise InputError(f"no HDF5 files found in {args.paths}")

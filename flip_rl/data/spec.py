@@ -16,6 +16,7 @@ from pathlib import Path
 from typing import Any
 
 from flip_rl.data.schema import ACTION_DIM
+from flip_rl.data.store import META_FILE, ClipStore
 from flip_rl.errors import InputError
 
 REQUIRED = ("image_size", "views", "grid", "horizon", "embedding_dim")
@@ -105,8 +106,6 @@ class DataSpec:
         """From a clip store (an object with ``.meta``, e.g. a ClipStore) or the path of one; ``history``
         defaults to the h the store was opened for (its ``history``); ``flows`` as in :meth:`from_meta`."""
         if isinstance(store, str | os.PathLike):
-            from flip_rl.data.store import META_FILE, ClipStore
-
             path = Path(store)
             if not (path / META_FILE).exists():
                 raise InputError(

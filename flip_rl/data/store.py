@@ -56,6 +56,7 @@ from tensordict import MemoryMappedTensor, TensorDict
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.data.replay_buffers.storages import LazyMemmapStorage
 from torchrl.data.replay_buffers.writers import ImmutableDatasetWriter
+from tqdm import tqdm
 
 from flip_rl.config import DataConfig, PolicyConfig
 from flip_rl.data.clips import PaddedClipSampler, clip_offsets, clip_rows
@@ -937,8 +938,6 @@ class ClipStore:
     def verify(self, progress: bool = False, episodes: Iterable[int] | None = None) -> VerifyReport:
         """Check every (not dropped) episode's rows, read straight from the files, and states against the
         checksums committed with them; works on a store whose rows files have the wrong size."""
-        from tqdm import tqdm
-
         meta, cap = self._doc["meta"], int(self._doc["capacity"])
         report = VerifyReport()
         if len(self):

@@ -25,7 +25,7 @@ def __getattr__(name: str) -> Any:
 
 
 try:
-    from flip_rl.envs.gym_registration import register_gym_envs
+    from flip_rl.envs.gym_ids import register_gym_envs
 
     register_gym_envs()
 except ImportError:  # gymnasium missing: TorchRL use is unaffected

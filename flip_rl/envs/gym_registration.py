@@ -19,19 +19,13 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+import torch
+from tensordict import TensorDict
 
-SUITE_IDS = {
-    "libero_10": ("LIBERO-10", 10),
-    "libero_90": ("LIBERO-90", 90),
-    "libero_spatial": ("LIBERO-Spatial", 10),
-    "libero_object": ("LIBERO-Object", 10),
-    "libero_goal": ("LIBERO-Goal", 10),
-}
+from flip_rl.envs.gym_ids import SUITE_IDS, gym_id, register_gym_envs
+from flip_rl.envs.libero import make_libero_env
 
-
-def gym_id(suite: str, task_id: int) -> str:
-    """The gymnasium id of a task, e.g. ``flip_rl/LIBERO-10-0``."""
-    return f"flip_rl/{SUITE_IDS[suite][0]}-{int(task_id)}"
+__all__ = ["SUITE_IDS", "LiberoGymEnv", "gym_id", "register_gym_envs"]
 
 
 class LiberoGymEnv(gym.Env):
@@ -48,8 +42,6 @@ class LiberoGymEnv(gym.Env):
         render_mode: str | None = None,
         **kwargs: Any,
     ):
-        from flip_rl.envs.libero import make_libero_env
-
         self._env = make_libero_env(suite, task_id, image_size=image_size, views=tuple(views), **kwargs)
         self.render_mode = render_mode
         spec = self._env.observation_spec["obs"]
@@ -93,9 +85,6 @@ class LiberoGymEnv(gym.Env):
         return self._obs(td), self._info(td)
 
     def step(self, action):
-        import torch
-        from tensordict import TensorDict
-
         td = TensorDict({"action": torch.as_tensor(np.asarray(action), dtype=torch.float32)}, batch_size=[])
         out = self._env.step(td)["next"]
         return (
@@ -113,19 +102,3 @@ class LiberoGymEnv(gym.Env):
 
     def close(self):
         self._env.close()
-
-
-def register_gym_envs() -> None:
-    """Register every LIBERO task id with gymnasium (cheap: no LIBERO import until ``gym.make``)."""
-    for suite, (prefix, n) in SUITE_IDS.items():
-        for i in range(n):
-            env_id = f"flip_rl/{prefix}-{i}"
-            if env_id in gym.registry:
-                continue
-            gym.register(
-                id=env_id,
-                entry_point="flip_rl.envs.gym_registration:LiberoGymEnv",
-                kwargs={"suite": suite, "task_id": i},
-                max_episode_steps=None,
-                disable_env_checker=True,
-            )

@@ -46,15 +46,26 @@ from typing import Any
 import numpy as np
 import torch
 from tensordict import TensorDictBase
+from torch import nn
+from torchrl.collectors import Collector
 from torchrl.envs import EnvBase, InitTracker, ParallelEnv, TransformedEnv
 from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 from flip_rl.agents.agent import REPLANNED, ActingAgent
+from flip_rl.checkpoint import CheckpointError, read_meta, tensors_crc
 from flip_rl.config import FlipConfig
+from flip_rl.data.language import make_language_encoder
 from flip_rl.data.schema import ACTION, FIXTURE_POSE, PIXELS, SIM_STATE
+from flip_rl.envs import libero_tasks
+from flip_rl.envs.libero import make_libero_env
 from flip_rl.errors import InputError
 from flip_rl.io import exclusive_lock, write_text_atomic
+from flip_rl.planners.beam_search import BeamSearchPlanner
+from flip_rl.planners.factory import WorldShapes, load_world_model, make_world_model_env
+from flip_rl.trainers.policy import load_policy
+from flip_rl.viz.media import write_mp4
+from flip_rl.viz.plan_video import _hwc, draw_tracks
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -173,18 +184,12 @@ def make_agent(
     record_plans: bool = False,
 ) -> ActingAgent:
     """The acting agent: the trained policy (+ the beam-search planner over the trained world model)."""
-    from flip_rl.data.language import make_language_encoder
-    from flip_rl.trainers.policy import load_policy
-
     policy = load_policy(policy_ckpt, device=device, cfg=cfg.policy)
     encoder_name = getattr(policy, "language_encoder_name", None) or cfg.data.language_encoder
     planner = None
     if policy.network.use_flow or policy.network.use_video:
         if world_model_dir is None:
             raise InputError(f"policy variant {policy.cfg.variant!r} plans: give the world model --ckpt-dir")
-        from flip_rl.planners.beam_search import BeamSearchPlanner
-        from flip_rl.planners.factory import WorldShapes, load_world_model, make_world_model_env
-
         d = policy.dims
         shapes = WorldShapes(d.history, d.views, d.image_size, d.plan_horizon, d.num_points, d.embedding_dim)
         world_model = load_world_model(world_model_dir, cfg.planner, device=device)
@@ -220,8 +225,6 @@ def make_agent_env(
 ) -> AgentEnv:
     """LIBERO task env (views of the config) with an ``is_init`` flag, cycling init states from the offset
     (or through ``init_state_ids``, in that order; ``reset(init_state_id=k)`` picks one, :class:`AgentEnv`)."""
-    from flip_rl.envs.libero import make_libero_env
-
     env = make_libero_env(
         suite,
         task_id,
@@ -248,8 +251,6 @@ def episode_frames(
     """RGB frames of one episode: every camera view, the current video plan's first view at the step executed,
     and (when the plan has flows) the same plan frame under its flow tracks (the dots of a whole grid would
     hide the plan if drawn on the only copy). ``plans``: the episode's plans (default ``agent.plan_log``)."""
-    from flip_rl.viz.plan_video import _hwc, draw_tracks
-
     pixels = traj.get(PIXELS)  # T×V×3×H×W
     replanned = traj.get(REPLANNED).reshape(-1).tolist()
     plans = list(agent.plan_log if plans is None else plans)
@@ -288,8 +289,6 @@ def run_task(
     ``init_states``: the init state of each episode, for envs that do not stamp it (``group_id``).
     ``before_episode(k)`` runs before the agent's first action of episode k (e.g. to seed it);
     ``on_episode(result)`` as soon as an episode's result (and video) is made, before the next one runs."""
-    from torchrl.collectors import Collector
-
     collector = Collector(
         env, agent, frames_per_batch=1, total_frames=-1, trajs_per_batch=1, traj_format="padded"
     )
@@ -339,8 +338,6 @@ def run_task(
 
 
 def _write_video(video_dir: Path, desc: str, result: dict[str, Any], frames: list[np.ndarray]) -> None:
-    from flip_rl.viz.media import write_mp4
-
     ok = "ok" if result["success"] else "fail"
     path = video_dir / f"{desc}_init{result['init_state']}_{ok}.mp4"
     write_mp4(path, frames, fps=20)
@@ -512,10 +509,6 @@ def eval_setting(cfg: FlipConfig, agent: ActingAgent, suite: str, tasks: Sequenc
     """What the episodes' outcomes depend on (the episode log's header, checked on resume): the policy's
     weights and acting settings, the planner's settings and weights, the tasks, init-state offset, step
     limit and env settings."""
-    from torch import nn
-
-    from flip_rl.checkpoint import tensors_crc
-
     setting: dict[str, Any] = {
         "suite": suite,
         "tasks": [int(t) for t in tasks],
@@ -563,8 +556,6 @@ def check_init_states(
 
 def check_policy_tasks(policy_ckpt: str | Path, suite: str, tasks: Sequence[int]) -> None:
     """Refuse a policy checkpoint that records the tasks it was trained on when the eval asks for others."""
-    from flip_rl.checkpoint import CheckpointError, read_meta
-
     path = Path(policy_ckpt)
     if (path / "ckpt" / "latest").exists():
         path = path / "ckpt"
@@ -585,9 +576,7 @@ def check_policy_tasks(policy_ckpt: str | Path, suite: str, tasks: Sequence[int]
 
 def _libero_init_state_count(suite: str) -> Callable[[int], int]:
     def count(task_id: int) -> int:
-        from flip_rl.envs.libero_tasks import init_states
-
-        return len(init_states(suite, int(task_id)))
+        return len(libero_tasks.init_states(suite, int(task_id)))
 
     return count
 

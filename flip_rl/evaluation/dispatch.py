@@ -17,8 +17,10 @@ from typing import Any
 
 from flip_rl.agents.agent import ActingAgent
 from flip_rl.config import FlipConfig
+from flip_rl.data.language import make_language_encoder
 from flip_rl.errors import InputError
 from flip_rl.evaluation.closed_loop import evaluate_closed_loop, make_agent_env
+from flip_rl.planners.oracle import OraclePlanner, OracleRecorder
 from flip_rl.trainers import dispatch
 from flip_rl.trainers import policy as policy_trainer
 
@@ -52,9 +54,6 @@ EVAL_PLANNERS = ("world_model", "oracle")
 def make_oracle_agent(cfg: FlipConfig, policy_ckpt: str | Path) -> ActingAgent:
     """The trained f / v / fv policy acting on oracle plans (:class:`~flip_rl.planners.oracle.OraclePlanner`
     at the policy's image size, plan horizon and the config's views; tracks with the annotation's tolerances)."""
-    from flip_rl.data.language import make_language_encoder
-    from flip_rl.planners.oracle import OraclePlanner
-
     policy = policy_trainer.load_policy(policy_ckpt, device=cfg.device, cfg=cfg.policy)
     if not (policy.network.use_flow or policy.network.use_video):
         raise InputError(
@@ -84,8 +83,6 @@ def evaluate_with_oracle_plans(
     """:func:`~flip_rl.evaluation.closed_loop.evaluate_closed_loop` with :func:`make_oracle_agent`: each task's
     env gets the planner attached and an :class:`~flip_rl.planners.oracle.OracleRecorder` (one env at a time:
     ``eval.workers`` must be 1). ``kwargs`` go to the closed loop (``suite``, ``tasks``, ``episodes``)."""
-    from flip_rl.planners.oracle import OracleRecorder
-
     if cfg.eval.workers != 1:
         raise InputError(
             f"eval.planner=oracle plans in this process for one env: eval.workers must be 1, got {cfg.eval.workers!r}"

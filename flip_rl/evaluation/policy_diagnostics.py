@@ -27,10 +27,12 @@ from __future__ import annotations
 from collections.abc import Sequence
 from typing import Any
 
+import h5py
 import numpy as np
 import torch
 from tensordict import TensorDict
 
+from flip_rl.agents.agent import ActingAgent
 from flip_rl.data.clips import clip_offsets, clip_rows
 from flip_rl.data.schema import (
     ACTION,
@@ -217,8 +219,6 @@ def between_demo_agreement(
 
 def demo_init_state_id(store: Any, episode_id: int) -> int:
     """The LIBERO fixed init state a stored demo started from (recorded by collection in its HDF5 attrs)."""
-    import h5py
-
     info = store.episodes[int(episode_id)]
     file, demo = info.get("file"), info.get("demo")
     if not file or not demo:
@@ -248,8 +248,6 @@ def follow_demo(
     Returns ``ee_distance`` (per step), ``departure_step`` (first step over ``tolerance``, or None),
     ``success`` and ``length``.
     """
-    from flip_rl.agents.agent import ActingAgent
-
     info = store.episodes[int(episode_id)]
     rows = store.episode(int(episode_id))
     demo_ee = rows.get(PROPRIO)[:, EE_POS].double()

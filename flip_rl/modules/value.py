@@ -32,6 +32,7 @@ from typing import Any
 
 import torch
 import torch.nn.functional as F
+from safetensors.torch import load_file
 from tensordict.nn import TensorDictModule
 from tensordict.utils import NestedKey
 from torch import nn
@@ -146,8 +147,6 @@ def _load_state_dict(path: str | Path) -> dict[str, torch.Tensor]:
     if not path.exists():
         raise InputError(f"ValueConfig.pretrained_path={str(path)!r}: no such file")
     if path.suffix == ".safetensors":
-        from safetensors.torch import load_file
-
         return load_file(str(path))
     try:
         state = torch.load(path, map_location="cpu", weights_only=True)

@@ -33,6 +33,7 @@ from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any
 
+import mujoco
 import numpy as np
 import torch
 from tensordict import TensorDictBase
@@ -43,8 +44,10 @@ from flip_rl.annotate.sim_tracker import record_scene, track_scene
 from flip_rl.data.schema import FLOW_VISIBLE, PLAN_FLOW, PLAN_VIDEO, QUERY_POINTS
 from flip_rl.envs.experts import make_expert
 from flip_rl.envs.experts.base import ScriptedExpert
-from flip_rl.envs.fixtures import set_fixture_poses
+from flip_rl.envs.fixtures import fixture_poses, set_fixture_poses
+from flip_rl.envs.libero import make_libero_env
 from flip_rl.envs.rendering import render_context_for_this_thread
+from flip_rl.envs.replay import StateRenderer
 from flip_rl.errors import InputError
 
 
@@ -77,8 +80,6 @@ def _mj(sim: Any) -> tuple[Any, Any]:
 
 def snapshot(raw_env: Any) -> SimSnapshot:
     """The current :class:`SimSnapshot` of a LIBERO ``ControlEnv`` (read only)."""
-    import mujoco
-
     robosuite_env = raw_env.env
     sim = robosuite_env.sim
     model, data = _mj(sim)
@@ -99,8 +100,6 @@ def _copy(value: Any) -> np.ndarray | None:
 def load_snapshot(raw_env: Any, snap: SimSnapshot) -> dict[str, np.ndarray]:
     """Put a LIBERO ``ControlEnv`` into ``snap`` and return LIBERO's observation there (as
     :class:`~flip_rl.envs.libero.FlipLiberoEnv` observes: kinematics refreshed, then the observables)."""
-    import mujoco
-
     robosuite_env = raw_env.env
     sim = robosuite_env.sim
     model, data = _mj(sim)
@@ -183,9 +182,6 @@ class OraclePlanner(TensorDictModuleBase):
         """Build the shadow env and renderers of ``suite``/``task_id`` (no-op if they are already that task's)."""
         if self.task == (suite, int(task_id)):
             return
-        from flip_rl.envs.libero import make_libero_env
-        from flip_rl.envs.replay import StateRenderer
-
         self.close()
         self.shadow = make_libero_env(suite, int(task_id), views=())
         kwargs = {"image_size": self.image_size, "views": self.views}
@@ -217,8 +213,6 @@ class OraclePlanner(TensorDictModuleBase):
             raise InputError("OraclePlanner.observe: attach(env) first")
         raw = self.env.raw_env
         if new_episode or self.record is None:
-            from flip_rl.envs.fixtures import fixture_poses
-
             self.record = EpisodeRecord(fixture_pose=fixture_poses(raw.sim.model).copy())
         self.record.steps.append(snapshot(raw))
 

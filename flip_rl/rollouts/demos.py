@@ -25,6 +25,8 @@ import h5py
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
+from torchrl.collectors import Collector, MultiAsyncCollector
+from tqdm import tqdm
 
 from flip_rl.config import CollectConfig, EnvConfig, load_config
 from flip_rl.data.hdf5 import append_libero_hdf5, demo_names, episode_from_rows, libero_header
@@ -38,8 +40,12 @@ from flip_rl.data.schema import (
     SIM_STATE,
     SUCCESS,
 )
+from flip_rl.envs.experts import make_expert
 from flip_rl.envs.experts.base import ScriptedExpert
 from flip_rl.envs.fixtures import fixture_names, xml_with_fixture_poses
+from flip_rl.envs.libero import RANDOM_PLACEMENT_BASE, make_libero_env
+from flip_rl.envs.libero_tasks import get_task, init_states
+from flip_rl.envs.replay import StateRenderer
 from flip_rl.errors import InputError
 from flip_rl.io import remove_stale_temporaries
 from flip_rl.rollouts.ray_backend import check_backend, make_ray_collector, require_ray
@@ -95,12 +101,7 @@ class ExpertEnvFactory:
     start_states: dict[int, tuple[Any, Any]] | None = None
 
     def __call__(self) -> Any:
-        from flip_rl.envs.libero import make_libero_env
-
-        if self.expert_factory is None:
-            from flip_rl.envs.experts import make_expert as factory
-        else:
-            factory = self.expert_factory
+        factory = make_expert if self.expert_factory is None else self.expert_factory
         env = make_libero_env(
             self.suite,
             self.task_id,
@@ -121,8 +122,6 @@ class ExpertEnvFactory:
 
 
 def _default_expert_factory(suite: str, task_id: int) -> ScriptedExpert:
-    from flip_rl.envs.experts import make_expert
-
     return make_expert(suite, task_id)
 
 
@@ -200,12 +199,6 @@ def collect_task(
     TorchRL's ``RayCollector`` instead (:mod:`flip_rl.rollouts.ray_backend`). Episodes are re-rendered
     and written here, in this process.
     """
-    from torchrl.collectors import Collector
-    from tqdm import tqdm
-
-    from flip_rl.envs.libero_tasks import get_task
-    from flip_rl.envs.replay import StateRenderer
-
     env_cfg = env_cfg or EnvConfig()
     collect_cfg = collect_cfg or CollectConfig()
     backend = check_backend(collect_cfg.backend)
@@ -233,9 +226,6 @@ def collect_task(
     if need == 0:
         return summary
     used = _used_init_states(demo_path) | _used_init_states(fail_path)
-    from flip_rl.envs.libero import RANDOM_PLACEMENT_BASE
-    from flip_rl.envs.libero_tasks import init_states
-
     placements = check_placements(collect_cfg.placements)
     if start_states is not None:  # registered start states: each tried once, in id order
         n_states = len(start_states)
@@ -294,8 +284,6 @@ def collect_task(
             **collector_kwargs,
         )
     else:
-        from torchrl.collectors import MultiAsyncCollector
-
         collector = MultiAsyncCollector(factories, expert_action_policy(noisy), **collector_kwargs)
     summary["collector"] = type(collector).__name__
     renderer = StateRenderer(suite, task_id, image_size=image_size, views=views, antialias=env_cfg.antialias)

@@ -30,6 +30,7 @@ import torch
 from tensordict import TensorDict, TensorDictBase
 
 from flip_rl.agents.agent import ActingAgent
+from flip_rl.annotate.tracker import make_tracker
 from flip_rl.checkpoint import read_meta
 from flip_rl.config import FlipConfig, load_config
 from flip_rl.data.schema import (
@@ -46,6 +47,7 @@ from flip_rl.data.schema import (
     SUCCESS,
 )
 from flip_rl.data.store import open_store
+from flip_rl.envs.replay import StateRenderer
 from flip_rl.errors import InputError
 from flip_rl.evaluation.closed_loop import make_agent, make_agent_env, run_task, summarize
 from flip_rl.io import write_text_atomic
@@ -83,9 +85,6 @@ class SimAnnotator:
     def __call__(self, rows: TensorDict, task_id: int) -> TensorDict:
         """Add exact flow tracks to ``rows``, rendered with the episode's ``("obs","fixture_pose")`` when the
         rows carry it (so its jointless bodies are where its env placed them)."""
-        from flip_rl.annotate.tracker import make_tracker
-        from flip_rl.envs.replay import StateRenderer
-
         if SIM_STATE not in rows.keys(True):
             raise InputError("rollout rows lack ('obs','sim_state'): the sim tracker cannot annotate them")
         if task_id not in self._trackers:

@@ -17,6 +17,7 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
+from torchrl.collectors.distributed import RayCollector
 
 from flip_rl.errors import InputError
 
@@ -63,8 +64,6 @@ def make_ray_collector(
     yields one whole trajectory per batch (``traj_format="cat"``, as flip_rl's local collectors);
     ``total_frames=-1`` collects until the caller stops iterating."""
     require_ray()
-    from torchrl.collectors.distributed import RayCollector
-
     kwargs: dict[str, Any] = {}
     collector_kwargs: dict[str, Any] = {}
     if trajs_per_batch is not None:

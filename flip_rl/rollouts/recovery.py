@@ -35,10 +35,15 @@ from typing import Any
 import numpy as np
 import torch
 
-from flip_rl.config import FlipConfig
+from flip_rl.config import FlipConfig, load_config
 from flip_rl.data.schema import FIXTURE_POSE, SIM_STATE
+from flip_rl.envs.experts.rollout import make_state_env
+from flip_rl.envs.experts.scene import Scene
+from flip_rl.envs.libero import START_STATE_BASE
 from flip_rl.errors import InputError
+from flip_rl.evaluation.closed_loop import _libero_agent_env, make_agent, run_task_parallel
 from flip_rl.io import write_text_atomic
+from flip_rl.rollouts.demos import collect_task
 
 PLAN_FILE = "takeovers.json"
 
@@ -46,9 +51,6 @@ PLAN_FILE = "takeovers.json"
 def first_lift_step(suite: str, task_id: int, states: np.ndarray, tolerance: float = 0.02) -> int:
     """The first step t of ``states`` (T×S flattened MuJoCo states) at which an object of the task stands
     more than ``tolerance`` m above its height at step 0; T if none ever does."""
-    from flip_rl.envs.experts.rollout import make_state_env
-    from flip_rl.envs.experts.scene import Scene
-
     states = np.asarray(states, dtype=np.float64)
     env = make_state_env(suite, task_id)
     try:
@@ -120,8 +122,6 @@ def run_policy_episodes(
     workers: int,
 ) -> tuple[list[dict[str, Any]], dict[int, Any]]:
     """One closed-loop episode of the policy per init state; (results, init state -> steps kept)."""
-    from flip_rl.evaluation.closed_loop import _libero_agent_env, make_agent, run_task_parallel
-
     agent = make_agent(cfg, policy_ckpt, device=cfg.device)
     make_env = functools.partial(
         _libero_agent_env, cfg, suite, agent.policy.dims.image_size, 0, int(task_id), list(init_states)
@@ -151,9 +151,6 @@ def collect_recovery(
     workers: int = 1,
 ) -> dict[str, Any]:
     """The three steps of the module docstring for one task; returns a summary (also ``out/summary.json``)."""
-    from flip_rl.envs.libero import START_STATE_BASE
-    from flip_rl.rollouts.demos import collect_task
-
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     suite = cfg.env.suite
@@ -221,8 +218,6 @@ def parse_ids(text: str) -> list[int]:
 
 
 def cli_recover(args: argparse.Namespace) -> int:
-    from flip_rl.config import load_config
-
     cfg = load_config(args.preset, list(args.overrides))
     if cfg.threads:
         torch.set_num_threads(int(cfg.threads))

@@ -17,6 +17,7 @@ from collections.abc import Iterable, Iterator
 from pathlib import Path
 from typing import Any
 
+import cv2
 import torch
 from tensordict import TensorDict
 
@@ -176,8 +177,6 @@ def evaluate(
         "ckpt": str(ckpt),
     }
     if out_dir is not None:
-        import cv2
-
         out_path = Path(out_dir)
         out_path.mkdir(parents=True, exist_ok=True)
         n = min(8, frames)

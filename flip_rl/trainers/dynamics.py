@@ -22,6 +22,7 @@ import time
 from pathlib import Path
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -313,8 +314,6 @@ def write_samples(
     out_dir: Path, history: torch.Tensor, pred: torch.Tensor, target: torch.Tensor, fps: int = 4
 ) -> list[str]:
     """``samples.png`` (all frames side by side) and ``samples.mp4`` (last history | generated | truth, over time)."""
-    import cv2
-
     out_dir.mkdir(parents=True, exist_ok=True)
     png = out_dir / "samples.png"
     with atomic_path(png) as tmp:

@@ -30,7 +30,9 @@ from typing import Any
 import torch
 from tensordict import TensorDictBase
 from torch import nn
+from torch.nn.parallel import DistributedDataParallel
 from torch.optim.swa_utils import AveragedModel, get_ema_multi_avg_fn
+from torchrl.record.loggers import get_logger
 from tqdm.auto import tqdm
 
 from flip_rl.checkpoint import CheckpointManager, config_mismatches
@@ -182,13 +184,9 @@ class Trainer:
         self.resume_changes: list[str] = []  # loss / train / eval settings that differ from the resumed ones
         self.logger = None
         if cfg.logger and self.rank == 0:
-            from torchrl.record.loggers import get_logger
-
             self.logger = get_logger(cfg.logger, logger_name=str(self.run_dir / "logs"), experiment_name=name)
         self._loss_fn = self.loss_module
         if self.world_size > 1:
-            from torch.nn.parallel import DistributedDataParallel
-
             ids = [self.device.index] if self.device.type == "cuda" else None
             self._loss_fn = DistributedDataParallel(self.loss_module, device_ids=ids)
         if cfg.compile:
