@@ -13,7 +13,7 @@ _LAZY = {"ClipStore", "make_clip_buffer"}
 
 def __getattr__(name: str) -> Any:
     if name in _LAZY:
-        from flip_rl.data import store
+        from flip_rl.data import store  # lazy: importing the schema alone loads no TorchRL
 
         return getattr(store, name)
     raise AttributeError(f"module 'flip_rl.data' has no attribute {name!r}")

@@ -18,7 +18,7 @@ _LAZY = {
 
 def __getattr__(name: str) -> Any:
     if name in _LAZY:
-        import importlib
+        import importlib  # lazy: import flip_rl.envs registers gym ids and loads no TorchRL
 
         return getattr(importlib.import_module(_LAZY[name]), name)
     raise AttributeError(f"module 'flip_rl.envs' has no attribute {name!r}")

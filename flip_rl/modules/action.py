@@ -492,7 +492,7 @@ def make_action_module(
     if cfg.variant not in VARIANTS:
         raise InputError(f"action.variant={cfg.variant!r}; expected one of {VARIANTS}")
     if cfg.variant == "diffusion":
-        from flip_rl.modules.action_diffusion import FlowDiffusion  # it builds on this module
+        from flip_rl.modules.action_diffusion import FlowDiffusion  # it subclasses this module's classes
 
         return FlowDiffusion(cfg, shapes, in_keys=in_keys, out_keys=out_keys)
     return FlowCVAE(cfg, shapes, in_keys=in_keys, out_keys=out_keys)

@@ -153,7 +153,7 @@ def _continue_training(cfg: FlipConfig, name: str, store: Any, run_dir: Path, st
         # continue the network that was trained (its variant, widths), not the config's defaults
         section = policy_config_from_checkpoint(run_dir / "ckpt", section)
     section = dataclasses.replace(section, train=dataclasses.replace(section.train, steps=done + steps))
-    module = importlib.import_module(f"flip_rl.trainers.{name}")
+    module = importlib.import_module(f"flip_rl.trainers.{name}")  # the trainer of this config module
     summary = module.train(dataclasses.replace(cfg, **{name: section}), store, str(run_dir))
     return {"from_step": done, "to_step": summary.get("steps"), "last_loss": summary.get("last_loss")}
 

@@ -43,7 +43,7 @@ def _print(result: dict) -> None:
 def cli_train(args: argparse.Namespace) -> int:
     cfg = _config(args)
     run_dir = args.run_dir or str(Path(cfg.run_dir) / args.module)
-    module = importlib.import_module(f"flip_rl.trainers.{args.module}")
+    module = importlib.import_module(f"flip_rl.trainers.{args.module}")  # only the trainer named
     result = module.train(cfg, args.store, run_dir)
     _print(result)
     return 0

@@ -11,7 +11,7 @@ from flip_rl.errors import InputError
 def cli_viz(args: argparse.Namespace) -> int:
     """Run the ``cli(args)`` of the module named by ``args.what`` (e.g. flip_rl/viz/flows.py)."""
     try:
-        module = importlib.import_module(f"flip_rl.viz.{args.what}")
+        module = importlib.import_module(f"flip_rl.viz.{args.what}")  # only the viz module named
     except ModuleNotFoundError as e:
         if e.name != f"flip_rl.viz.{args.what}":
             raise
