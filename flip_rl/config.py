@@ -13,7 +13,6 @@ from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
-import torch
 from omegaconf import OmegaConf
 from omegaconf.errors import ConfigAttributeError, ConfigKeyError, ValidationError
 
@@ -651,6 +650,8 @@ def load_config(preset: str = "tiny", overrides: list[str] | None = None) -> Fli
 
 def apply_threads(cfg: FlipConfig) -> None:
     """Set torch's intra-op thread count from ``cfg.threads`` (a no-op at 0 or off the CPU)."""
+    import torch  # here only: reading and checking configs loads no torch (~1.5 s)
+
     if cfg.threads > 0 and str(cfg.device).startswith("cpu"):
         torch.set_num_threads(cfg.threads)
 

@@ -17,7 +17,6 @@ from collections.abc import Callable, Sequence
 from typing import Any
 
 import torch
-from torchrl.collectors.distributed import RayCollector
 
 from flip_rl.errors import InputError
 
@@ -69,6 +68,9 @@ def make_ray_collector(
     if trajs_per_batch is not None:
         kwargs["trajs_per_batch"] = trajs_per_batch
         collector_kwargs["traj_format"] = "cat"
+    # here only: torchrl.collectors.distributed warns about its deprecated weight updaters on import
+    from torchrl.collectors.distributed import RayCollector
+
     collector = RayCollector(
         list(env_factories),
         policy,
