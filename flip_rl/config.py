@@ -335,7 +335,12 @@ class PolicyConfig:
     n_action_steps: int = _eval(8)  # actions executed before replanning
     hidden: int = 96  # width of every token
     heads: int = 4
-    depth: int = 3  # AdaLN-Zero denoiser blocks over the action chunk (cross-attend to the context)
+    # transformer (AdaLN-Zero blocks cross-attending to the context) | unet (Diffusion Policy's 1-D
+    # convolutional U-Net over the chunk, FiLM-conditioned on the flattened observation tokens)
+    denoiser: str = "transformer"
+    depth: int = 3  # transformer: AdaLN-Zero denoiser blocks over the action chunk
+    unet_channels: list[int] = field(default_factory=lambda: [64, 128, 256])  # unet: width of each level
+    unet_cond: int = 256  # unet: width of the FiLM condition vector
     context_depth: int = 1  # transformer layers over the observation + plan tokens
     mlp_ratio: float = 2.0
     image_encoder: str = "patch"  # keypoints (per-view CNN + spatial softmax) | patch (pooled patch tokens)

@@ -1,16 +1,19 @@
 """The plan-conditioned diffusion policy: observation history + language + plan → a chunk of robot actions.
 
 Diffusion Policy (Chi et al.) with FLIP's plan as extra condition. A chunk of ``Ta`` actions (B×Ta×7,
-normalised to [-1, 1] with min/max statistics of the training data) is denoised by a small transformer:
+normalised to [-1, 1] with min/max statistics of the training data) is denoised by a small network:
 
     image tokens    = ``image_encoder="keypoints"``: per view, a small GroupNorm CNN with spatial-softmax
                       keypoints → 1 token per image (:mod:`flip_rl.modules.keypoint_encoder`);
                       ``"patch"``: a shared patch stem + two convolutions, pooled to n = tokens² per image
     context tokens  = [language, proprio (h), history images (h·V·n), flow tracks (V·K), video plan (L'·V·n)]
                       each with a type / time / view code, mixed by ``context_depth`` transformer layers
-    action tokens   = Linear(noisy action) + position code                                 B×Ta×D
-    denoiser        = ``depth`` AdaLN-Zero blocks: self-attention over the chunk, cross-attention to the
-                      context tokens; AdaLN conditioning c = MLP(diffusion timestep) + MLP(language
+    denoiser        = ``"unet"``: Diffusion Policy's 1-D convolutional U-Net over the chunk
+                      (:mod:`flip_rl.modules.unet1d`), FiLM-conditioned on Linear([timestep code, language,
+                      the flattened proprio and history-image tokens, the mean context token]);
+                      ``"transformer"``: action tokens Linear(noisy action) + position code (B×Ta×D)
+                      through ``depth`` AdaLN-Zero blocks: self-attention over the chunk, cross-attention to
+                      the context tokens; AdaLN conditioning c = MLP(diffusion timestep) + MLP(language
                       + [``global_condition``] MLP(the flattened proprio and history-image tokens))
     output          = the noise (``prediction_type="epsilon"``), the clean chunk ("sample") or v
 
@@ -69,9 +72,11 @@ from flip_rl.modules.blocks import (
 from flip_rl.modules.checks import check_finite, check_pixels
 from flip_rl.modules.keypoint_encoder import ConvKeypointEncoder
 from flip_rl.modules.pretrained import Pretrained
+from flip_rl.modules.unet1d import ConditionalUnet1D
 
 VARIANTS = ("dp", "f", "v", "fv")
 IMAGE_ENCODERS = ("keypoints", "patch")
+DENOISERS = ("transformer", "unet")
 IMAGE_POOLS = ("avg", "attention")  # how the patch encoder pools its grid into image_tokens² tokens
 
 
@@ -239,6 +244,8 @@ class PolicyNetwork(nn.Module):
         self.use_video = "v" in cfg.variant
         if cfg.image_encoder not in IMAGE_ENCODERS:
             raise InputError(f"policy.image_encoder={cfg.image_encoder!r}; expected one of {IMAGE_ENCODERS}")
+        if cfg.denoiser not in DENOISERS:
+            raise InputError(f"policy.denoiser={cfg.denoiser!r}; expected one of {DENOISERS}")
         if cfg.image_encoder == "keypoints":
             # one encoder per camera view (the eye-in-hand and the scene camera see different worlds)
             self.image = nn.ModuleList(
@@ -277,13 +284,21 @@ class PolicyNetwork(nn.Module):
             self.flow = nn.Sequential(nn.Linear(flow_in, d), nn.GELU(approximate="tanh"), nn.Linear(d, d))
         self.context = Transformer(d, cfg.context_depth, cfg.heads, cfg.mlp_ratio)
         self.time_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
+        n_obs = dims.history * (dims.views * self.image_tokens + (1 if cfg.use_proprio else 0))
+        self.obs_mlp = None
+        self.unet = None
+        if cfg.denoiser == "unet":
+            # Diffusion Policy's global condition: timestep, language, every observation token of the
+            # history flattened, and the mean of the mixed context (which carries the plan)
+            self.cond_proj = nn.Linear((3 + n_obs) * d, cfg.unet_cond)
+            self.unet = ConditionalUnet1D(
+                dims.action_dim, dims.action_horizon, cfg.unet_cond, list(cfg.unet_channels)
+            )
+            return
         self.lang_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
         if cfg.global_condition:
             # Diffusion Policy's global FiLM condition: every observation token of the history, flattened
-            n_obs = dims.history * (dims.views * self.image_tokens + (1 if cfg.use_proprio else 0))
             self.obs_mlp = nn.Sequential(nn.Linear(n_obs * d, d), nn.SiLU(), nn.Linear(d, d))
-        else:
-            self.obs_mlp = None
         self.action_in = nn.Linear(dims.action_dim, d)
         self.register_buffer(
             "action_pos", sincos_embed_1d(torch.arange(dims.action_horizon), d), persistent=False
@@ -371,8 +386,9 @@ class PolicyNetwork(nn.Module):
             hist = random_shift(hist.flatten(1, 2), self.cfg.random_shift, generator).view_as(hist)
         tokens.append(self._images(hist, torch.arange(d.history) - (d.history - 1), kind=2))
         cond = lang
+        obs = torch.cat(tokens[1:], dim=1).flatten(1)  # B×(n_obs·D): proprio and history-image tokens
         if self.obs_mlp is not None:
-            cond = cond + self.obs_mlp(torch.cat(tokens[1:], dim=1).flatten(1))
+            cond = cond + self.obs_mlp(obs)
         if self.use_flow:
             if flow is None:
                 raise InputError(f"policy variant {self.cfg.variant!r} needs a flow plan")
@@ -392,6 +408,8 @@ class PolicyNetwork(nn.Module):
             frames = video[:, idx].float() / 127.5 - 1
             tokens.append(self._images(frames, torch.tensor(idx) + 1, kind=4))
         context = self.context(torch.cat(tokens, dim=1))
+        if self.unet is not None:
+            cond = torch.cat([lang, obs, context.mean(1)], dim=-1)
         return context, cond
 
     # -- denoiser --------------------------------------------------------------------------------
@@ -403,6 +421,9 @@ class PolicyNetwork(nn.Module):
         timestep = (
             torch.as_tensor(timestep, device=noisy.device).expand(b) if timestep.dim() == 0 else timestep
         )
+        if self.unet is not None:
+            t_code = self.time_mlp(sincos_embed_1d(timestep, context.shape[-1]))
+            return self.unet(noisy, self.cond_proj(torch.cat([t_code, lang], dim=-1)))
         c = self.time_mlp(sincos_embed_1d(timestep, context.shape[-1])) + self.lang_mlp(lang)
         x = self.action_in(noisy) + self.action_pos
         for block in self.blocks:
@@ -461,6 +482,7 @@ LEGACY_NETWORK_FIELDS = {
     "normalize_proprio": False,
     "image_pool": "avg",
     "proprio_indices": [],
+    "denoiser": "transformer",
 }
 
 

@@ -27,6 +27,8 @@ def _sample(b=3, **kw):
 
 def _policy(variant="fv", td=None, **kw):
     td = _sample() if td is None else td
+    if kw.get("denoiser") == "unet":
+        kw = {"unet_channels": [16, 32], "unet_cond": 32, **kw}
     cfg = PolicyConfig(variant=variant, hidden=32, depth=2, heads=2, inference_steps=3, **kw)
     return PlanConditionedDiffusionPolicy(cfg, PolicyDims.from_sample(td)), td
 
@@ -38,9 +40,10 @@ def _randomize(module):
             p.copy_(torch.randn(p.shape, generator=g) * 0.2)
 
 
+@pytest.mark.parametrize("denoiser", ["transformer", "unet"])
 @pytest.mark.parametrize("variant", VARIANTS)
-def test_action_chunk_shape_and_range(variant):
-    policy, td = _policy(variant)
+def test_action_chunk_shape_and_range(variant, denoiser):
+    policy, td = _policy(variant, denoiser=denoiser)
     policy.normalizer.set_stats(-2 * torch.ones(7), 3 * torch.ones(7))
     out = policy(td.clone())
     action = out["action"]
@@ -74,9 +77,10 @@ def test_planner_view_reads_the_plan_keys_with_shared_weights():
     torch.testing.assert_close(a, b)
 
 
+@pytest.mark.parametrize("denoiser", ["transformer", "unet"])
 @pytest.mark.parametrize(("variant", "key"), [("f", FLOW_POINTS), ("v", FUTURE_PIXELS), ("dp", FLOW_POINTS)])
-def test_output_depends_on_the_plan_only_when_conditioned(variant, key):
-    policy, td = _policy(variant)
+def test_output_depends_on_the_plan_only_when_conditioned(variant, key, denoiser):
+    policy, td = _policy(variant, denoiser=denoiser)
     _randomize(policy)
     other = td.clone()
     other[key] = other[key].flip(0)  # another sample's plan
@@ -103,6 +107,28 @@ def test_gradients_reach_every_condition_encoder():
         ("cross-attention", net.blocks[0].cross.to_kv.weight),
     ]:
         assert param.grad is not None and param.grad.abs().sum() > 0, name
+
+
+def test_unet_gradients_reach_every_condition_encoder():
+    policy, td = _policy("fv", denoiser="unet", random_shift=2)
+    PolicyDiffusionLoss(policy)(td)["loss_diffusion"].backward()
+    net = policy.network
+    assert not hasattr(net, "blocks")  # no transformer denoiser built beside the U-Net
+    for name, param in [
+        ("image stem", net.image.stem.proj.weight),
+        ("flow", net.flow[0].weight),
+        ("language", net.language.weight),
+        ("proprio", net.proprio.weight),
+        ("context", net.context.blocks[0].attn.to_q.weight),
+        ("condition", net.cond_proj.weight),
+    ]:
+        assert param.grad is not None and param.grad.abs().sum() > 0, name
+    assert all(p.grad is not None for p in net.unet.parameters())
+
+
+def test_unknown_denoiser_is_rejected():
+    with pytest.raises(InputError, match="policy.denoiser"):
+        _policy("dp", denoiser="mlp")
 
 
 def _moved_patch_images():

@@ -143,22 +143,27 @@ def test_train_from_a_clip_store_on_disk(tmp_path):
 
 
 def test_a_checkpoint_written_before_the_encoder_options_loads_as_it_was_built(tmp_path):
-    """A checkpoint whose config predates image_encoder / global_condition / normalize_proprio rebuilds the
-    patch encoder without proprio scaling it was trained with; a config edited to another encoder than its
+    """A checkpoint whose config predates image_encoder / global_condition / normalize_proprio / denoiser
+    rebuilds the patch encoder without proprio scaling and the transformer denoiser it was trained with; a config edited to another encoder than its
     weights is one CheckpointError naming the file."""
     legacy = {
         "policy.image_encoder": "patch",
         "policy.global_condition": "false",
         "policy.normalize_proprio": "false",
+        "policy.denoiser": "transformer",
     }
     train(_cfg(steps=2, **legacy), FakeClipStore(), str(tmp_path / "p"), progress=False)
     meta_file = next((tmp_path / "p" / "ckpt").glob("step_*/meta.json"))
     meta = json.loads(meta_file.read_text())
-    for key in ("image_encoder", "global_condition", "normalize_proprio", "encoder_channels", "keypoints"):
+    for key in (
+        *("image_encoder", "global_condition", "normalize_proprio", "encoder_channels", "keypoints"),
+        *("denoiser", "unet_channels", "unet_cond"),
+    ):
         meta["config"]["policy"].pop(key)
     meta_file.write_text(json.dumps(meta))
     policy = load_policy(tmp_path / "p")
     assert policy.cfg.image_encoder == "patch" and policy.network.proprio_normalizer is None
+    assert policy.cfg.denoiser == "transformer" and policy.network.unet is None
     meta["config"]["policy"]["image_encoder"] = "keypoints"
     meta_file.write_text(json.dumps(meta))
     with pytest.raises(CheckpointError, match="weights.safetensors|meta.json|step_"):

@@ -45,14 +45,19 @@ def _store(path):
     return store
 
 
-@pytest.mark.parametrize("encoder", ["keypoints", "patch"])
-def test_policy_overfits_one_episode(tmp_path, encoder):
+@pytest.mark.parametrize(
+    "encoder, denoiser", [("keypoints", "transformer"), ("patch", "transformer"), ("patch", "unet")]
+)
+def test_policy_overfits_one_episode(tmp_path, encoder, denoiser):
     """Also the guard of the proprio normaliser: this episode's proprio moves by ~0.03 over its length, and
     without ``normalize_proprio`` the same training leaves the open-loop error at ~0.3 (the mean action's)."""
     store = _store(tmp_path / "store")
     overrides = [
         "policy.variant=dp",
         f"policy.image_encoder={encoder}",
+        f"policy.denoiser={denoiser}",
+        "policy.unet_channels=[16,32]",
+        "policy.unet_cond=32",
         "policy.encoder_channels=[8,16]",
         "policy.keypoints=8",
         "policy.hidden=32",
