@@ -20,9 +20,6 @@ ALLOWED: dict[tuple[str, str], str] = {
     ("cli.py", "_resolve"): "the command table imports one sub-command's package, so --help imports none",
     ("data/__init__.py", "__getattr__"): "lazy re-export: importing the data schema alone loads no TorchRL",
     ("envs/__init__.py", "__getattr__"): "lazy re-export: import flip_rl.envs registers gym ids, no TorchRL",
-    ("modules/action.py", "make_action_module"): (
-        "FlowDiffusion subclasses this module's PretrainedActionModule, whose loader builds any variant"
-    ),
     ("trainers/dispatch.py", "cli_train"): "flip-rl train MODULE: the trainer named on the command line",
     ("trainers/dispatch.py", "cli_eval"): "flip-rl eval MODULE: the trainer named on the command line",
     ("viz/dispatch.py", "cli_viz"): "flip-rl viz WHAT: the viz module named on the command line",

@@ -23,7 +23,7 @@ from torch import nn
 
 from flip_rl.config import ActionConfig
 from flip_rl.errors import InputError
-from flip_rl.modules.action import (
+from flip_rl.modules.action_base import (
     IN_KEYS,
     OUT_KEYS,
     ActionContext,
@@ -34,10 +34,9 @@ from flip_rl.modules.action import (
     check_action_inputs,
     flow_unit_px,
     rebuild_flow,
-    resolve_keys,
     write_prediction,
 )
-from flip_rl.modules.blocks import Mlp, Transformer, sincos_embed_1d, with_keys
+from flip_rl.modules.blocks import Mlp, Transformer, resolve_keys, sincos_embed_1d, with_keys
 
 SAMPLE_CHANNELS = 3  # scale, dx, dy
 
@@ -67,6 +66,8 @@ class FlowDiffusion(PretrainedActionModule, TensorDictModuleBase):
     ``in_keys`` / ``out_keys`` as :class:`~flip_rl.modules.action.FlowCVAE`'s.
     """
 
+    variants = ("diffusion",)
+
     def __init__(
         self,
         cfg: ActionConfig,
@@ -76,7 +77,7 @@ class FlowDiffusion(PretrainedActionModule, TensorDictModuleBase):
         out_keys: Sequence[NestedKey] | None = None,
     ):
         super().__init__()
-        if cfg.variant != "diffusion":
+        if cfg.variant not in self.variants:
             raise InputError(f"FlowDiffusion: action.variant={cfg.variant!r}; expected 'diffusion'")
         if cfg.diffusion_scheduler not in ("ddim", "ddpm"):
             raise InputError(f"action.diffusion_scheduler={cfg.diffusion_scheduler!r}; expected ddim or ddpm")

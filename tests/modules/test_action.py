@@ -12,8 +12,12 @@ from flip_rl.modules.action import (
     PRED_DIRECTION,
     PRED_POINTS,
     PRED_SCALE,
+    VARIANTS,
     ActionShapes,
     FlowCVAE,
+    FlowDiffusion,
+    PretrainedActionModule,
+    action_module_class,
     make_action_module,
     rebuild_flow,
     reparameterize,
@@ -150,3 +154,20 @@ def test_paper_sizes_are_valid_configs() -> None:
     small = load_config("paper", [f"action.{k}={v}" for k, v in ACTION_SIZES["S"].items()])
     module = make_action_module(small.action, ActionShapes(small.data.history, small.annotate.horizon, 2, E))
     assert 10e6 < sum(p.numel() for p in module.parameters()) < 40e6
+
+
+def test_each_variant_is_built_by_the_class_registered_for_it() -> None:
+    """The shared base (action_base) builds any variant without importing the variants' modules: each
+    class registers the variants it names; make_action_module and the loader read that table."""
+    assert {v: action_module_class(v) for v in VARIANTS} == {
+        "cvae": FlowCVAE,
+        "abs": FlowCVAE,
+        "noaux": FlowCVAE,
+        "diffusion": FlowDiffusion,
+    }
+    for variant in VARIANTS:
+        assert type(_module(variant, 1)) is action_module_class(variant)
+    with pytest.raises(InputError, match="action.variant='vae'"):
+        action_module_class("vae")
+    with pytest.raises(TypeError, match="built by"):
+        type("Another", (PretrainedActionModule,), {"variants": ("cvae",)})
