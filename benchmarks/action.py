@@ -4,8 +4,12 @@ Trains every variant with the same preset and step budget on the same clip store
 scores prior samples on its held-out (val) episodes; prints one table and writes it, with the command, to
 ``benchmarks/results/action.md``. A "static" row (every point predicted to stay put) is the floor to beat.
 
-    python benchmarks/action.py --store /work/data/store_tiny --steps 400
-    python benchmarks/action.py --synthetic            # a write_synthetic_store instead of LIBERO clips
+    python recipes/flip_libero.py run_dir=RUN stages=[collect,annotate]   # once: LIBERO demos -> RUN/store
+    python benchmarks/action.py --store RUN --steps 400                    # RUN, or any clip store STORE
+    python benchmarks/action.py --synthetic --steps 20 --variants cvae     # no LIBERO: a write_synthetic_store
+
+``--store`` is a clip store or a recipe run directory (its ``store/``). The variants train into ``--run-dir``
+(default ``runs/bench_action``, made if missing; a rerun resumes each variant's training).
 
 Metrics (flip_rl.metrics.flow): ADE / LTDR over moving (point, step) pairs (true step length >= 1 px),
 ADE over all pairs, oracle best-of-N ADE over moving pairs, and generation time per flow (batched).
@@ -16,6 +20,8 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import json
+import os
+import platform
 import shlex
 import sys
 import time
@@ -38,19 +44,23 @@ from flip_rl.trainers.action import (
 VARIANTS = ("cvae", "abs", "noaux", "diffusion")
 
 
-def wait_for_store(store: Path, deadline: str | None) -> bool:
-    """Wait for ``store/READY`` until ``deadline`` (HH:MM UTC today); True if it is there."""
-    if (store / "READY").exists() or deadline is None:
-        return (store / "READY").exists()
-    now = dt.datetime.now(dt.UTC)
-    hh, mm = (int(x) for x in deadline.split(":"))
-    until = now.replace(hour=hh, minute=mm, second=0, microsecond=0)
-    print(f"waiting for {store / 'READY'} until {until:%H:%M} UTC ...", flush=True)
-    while dt.datetime.now(dt.UTC) < until:
-        if (store / "READY").exists():
-            return True
-        time.sleep(30)
-    return (store / "READY").exists()
+def resolve_store(p: argparse.ArgumentParser, path: str) -> Path:
+    """``--store``: a clip store, or a recipe run directory holding one in ``store/``."""
+    for candidate in (Path(path), Path(path) / "store"):
+        if (candidate / "store.json").exists():
+            return candidate
+    p.error(
+        f"--store {path}: neither a clip store (no store.json) nor a recipe run directory with store/; "
+        "make one with `python recipes/flip_libero.py run_dir=RUN stages=[collect,annotate]`"
+    )
+
+
+def check_work_dir(p: argparse.ArgumentParser, path: str) -> Path:
+    """``--run-dir``: this benchmark's own folder, never a recipe run directory or a store."""
+    work = Path(path)
+    if (work / "stages").is_dir() or (work / "config.json").exists() or (work / "store.json").exists():
+        p.error(f"--run-dir {path}: a recipe run directory or a store; name a folder of this benchmark's own")
+    return work
 
 
 def static_baseline(batches: list, threshold_px: float) -> dict[str, float]:
@@ -77,30 +87,33 @@ def store_summary(store) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--store", default="/work/data/store_tiny")
-    p.add_argument("--wait-until", default=None, help="HH:MM UTC: wait for STORE/READY until then")
-    p.add_argument("--synthetic", action="store_true", help="use a write_synthetic_store (no LIBERO)")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--store", help="a clip store, or a recipe run directory RUN (uses RUN/store)")
+    src.add_argument("--synthetic", action="store_true", help="use a write_synthetic_store (no LIBERO)")
     p.add_argument("--preset", default="tiny")
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--variants", nargs="+", default=list(VARIANTS), choices=VARIANTS)
     p.add_argument(
         "--eval-batches", type=int, default=8, help="held-out batches (of train.batch_size) scored"
     )
-    p.add_argument("--run-dir", default="/tmp/flip_action_bench")
+    p.add_argument(
+        "--run-dir", default="runs/bench_action", help="where the variants train (made if missing)"
+    )
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "action.md"))
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("overrides", nargs="*", default=[], help="config overrides key=value")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
+    load0 = os.getloadavg()[0]
     command = "python " + " ".join(shlex.quote(a) for a in [sys.argv[0], *(argv or sys.argv[1:])])
 
+    check_work_dir(p, args.run_dir)
     note = ""
-    store_path = Path(args.store)
-    if args.synthetic or not wait_for_store(store_path, args.wait_until):
+    if not args.synthetic:
+        store_path = resolve_store(p, args.store)
+    else:
         from flip_rl.testing.stores import write_synthetic_store
 
-        if not args.synthetic:
-            note = f"**{store_path}/READY was not there: this ran on a synthetic store instead.** "
         cfg0 = load_config(args.preset, args.overrides)
         store_path = Path(args.run_dir) / "synthetic_store"
         if not (store_path / "meta.json").exists() and not store_path.exists():
@@ -162,8 +175,9 @@ def main(argv: list[str] | None = None) -> int:
     print("\n" + table)
     body = (
         f"# Action module benchmark\n\n{note}\n\nCommand: `{command}`\n\n"
-        f"Date: {dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC, CPU, torch threads {args.threads} "
-        f"(the machine's 2 cores were shared with other jobs: times are indicative).\n\n"
+        f"Date: {dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC. Machine: {platform.machine()}, "
+        f"{os.cpu_count()} CPU cores, no GPU used, torch threads {args.threads}; load average "
+        f"{load0:.1f} at the start, {os.getloadavg()[0]:.1f} at the end (other jobs make times indicative).\n\n"
         f"Store: `{store_path}`: {store_summary(store)}.\n\n"
         f"Each variant: preset `{args.preset}`, {args.steps} AdamW steps of batch {cfg.action.train.batch_size}, "
         f"EMA weights scored on {args.eval_batches} held-out batches ({args.eval_batches * cfg.action.train.batch_size} "

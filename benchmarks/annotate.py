@@ -10,7 +10,13 @@ Prints, and writes with the command to ``benchmarks/results/annotate.md``:
   (paper: 128 px, 2 views, 529 points, L = 16, history 16, future 16, on a synthetic store of that shape),
 - the on-paper disk size of a paper-shape store of 50 demos × 10 tasks.
 
-    python benchmarks/annotate.py --demos /work/data/demos_tiny --store /work/data/store_tiny
+    python recipes/flip_libero.py run_dir=RUN stages=[collect,annotate]   # once: RUN/demos and RUN/store
+    python benchmarks/annotate.py --demos RUN              # RUN/demos, and RUN/store for the on-disk rows
+    python benchmarks/annotate.py --demos DEMOS --store STORE --max-frames 30
+
+``--demos`` is a folder of LIBERO HDF5 demos (``flip-rl collect --out DEMOS``) or a recipe run directory
+(its ``demos/``; then ``--store`` defaults to its ``store/``). ``--store`` is optional: without it the
+on-disk and real-store sampling rows are left out. The synthetic stores go to a temporary folder.
 """
 
 from __future__ import annotations
@@ -18,6 +24,7 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import os
+import platform
 import shlex
 import sys
 import tempfile
@@ -148,8 +155,14 @@ def bench_sampling(store: ClipStore, batches: int, batch: int = 32) -> float:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--demos", default="/work/data/demos_tiny", help="folder of LIBERO HDF5 demos")
-    p.add_argument("--store", default="/work/data/store_tiny", help="a real tiny store (optional)")
+    p.add_argument(
+        "--demos",
+        required=True,
+        help="folder of LIBERO HDF5 demos, or a recipe run directory RUN (RUN/demos)",
+    )
+    p.add_argument(
+        "--store", default=None, help="a clip store (optional; default RUN/store with --demos RUN)"
+    )
     p.add_argument("--episodes", type=int, default=1, help="demos per file for tracker timing/ADE")
     p.add_argument("--max-frames", type=int, default=120, help="frames per demo for tracker timing/ADE")
     p.add_argument(
@@ -161,7 +174,20 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--cotracker-path", default=None)
     p.add_argument("--out", default=str(Path(__file__).parent / "results" / "annotate.md"))
     args = p.parse_args(argv)
+    demos = Path(args.demos)
+    if (demos / "demos").is_dir() and not any(demos.glob("*.hdf5")):  # a recipe run directory
+        if args.store is None and (demos / "store" / "store.json").exists():
+            args.store = str(demos / "store")
+        demos = demos / "demos"
+    if not demos.is_dir() or not any(demos.glob("*.hdf5")):
+        p.error(
+            f"--demos {args.demos}: no .hdf5 demos there; make them with `python recipes/flip_libero.py "
+            "run_dir=RUN stages=[collect]` (then --demos RUN) or `flip-rl collect ... --out DEMOS`"
+        )
+    if args.store is not None and not (Path(args.store) / "store.json").exists():
+        p.error(f"--store {args.store}: not a clip store (no store.json)")
     torch.set_num_threads(1)
+    load0 = os.getloadavg()[0]
     cfg = AnnotateConfig()
     lines = [f"# Annotation benchmark ({dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC)", ""]
     lines += [
@@ -171,11 +197,12 @@ def main(argv: list[str] | None = None) -> int:
         "",
     ]
     lines += [
-        f"Machine: {os.cpu_count()} CPU cores shared with other jobs (timings are noisy), torch threads 1.",
+        f"Machine: {platform.machine()}, {os.cpu_count()} CPU cores, no GPU used, torch threads 1; load average "
+        f"{load0:.1f} at the start (the end's is the last line); other jobs make the timings noisy.",
         "",
     ]
 
-    fps, ade = bench_trackers(Path(args.demos), args.episodes, args.max_frames, cfg, args.cotracker_path)
+    fps, ade = bench_trackers(demos, args.episodes, args.max_frames, cfg, args.cotracker_path)
     lines += [
         f"## Trackers ({ade['episodes']} demos, {ade['frames']} frames, {TINY['image_size']} px, 2 views, "
         f"{cfg.grid}×{cfg.grid} points, L = {cfg.horizon})",
@@ -204,13 +231,14 @@ def main(argv: list[str] | None = None) -> int:
     lines += ["## Storage", "", "| shape | bytes per frame (row) |", "|---|---|"]
     lines += [f"| tiny (64 px, 2 views, 64 points, L 8) | {tiny_b:,} |"]
     lines += [f"| paper (128 px, 2 views, 529 points, L 16) | {paper_b:,} |"]
-    real = Path(args.store)
-    if (real / "store.json").exists():
+    real = Path(args.store) if args.store else None
+    has_real = real is not None
+    if has_real:
         st = ClipStore.open(real)
         disk = du_bytes(real)
         lines += [f"| {real} on disk ({len(st)} frames) | {disk / max(len(st), 1):,.0f} (du / frames) |"]
     n_frames = 50 * 10 * args.assumed_length
-    if (real / "store.json").exists():
+    if has_real:
         lines += ["", f"Mean episode length of {real}: {len(st) / max(len(st.episodes), 1):.0f} steps."]
     lines += [
         "",
@@ -221,7 +249,7 @@ def main(argv: list[str] | None = None) -> int:
     ]
 
     lines += ["## Clip sampling (ClipStore.sample, batch 32)", "", "| store | clips/s |", "|---|---|"]
-    with tempfile.TemporaryDirectory(dir=os.environ.get("TMPDIR", "/tmp")) as tmp:
+    with tempfile.TemporaryDirectory() as tmp:
         tiny = write_synthetic_store(
             Path(tmp) / "tiny",
             tasks=2,
@@ -234,7 +262,7 @@ def main(argv: list[str] | None = None) -> int:
             history=2,
         )
         lines += [f"| synthetic tiny shape (h 2, F 8) | {bench_sampling(tiny, args.batches):.0f} |"]
-        if (real / "store.json").exists():
+        if has_real:
             lines += [
                 f"| {real} (h 2, F 8) | {bench_sampling(ClipStore.open(real, history=2), args.batches):.0f} |"
             ]
@@ -267,6 +295,7 @@ def main(argv: list[str] | None = None) -> int:
         "The synthetic stores were just written, so their pages are in the OS cache: these are memory-speed "
         "figures; a store larger than RAM samples at disk speed.",
     ]
+    lines += ["", f"Load average at the end: {os.getloadavg()[0]:.1f}."]
     text = "\n".join(lines) + "\n"
     print(text)
     write_text_atomic(args.out, text)

@@ -1,7 +1,13 @@
 """The closed-loop table at the ``cpu_hour`` preset: data, world model, policies and evaluation in parallel lanes.
 
-    python benchmarks/closed_loop_large.py --root /work/large --demos /work/large/demos \\
-        --store /work/large/store --ae-store /work/data/store_tiny --lanes 2 --deadline-min 60
+    flip-rl collect --suite libero_10 --task 0 1 --episodes 16 --image-size 64 --workers 2 --out DEMOS
+    python benchmarks/closed_loop_large.py --root ROOT --demos DEMOS --store STORE --ae-store STORE \\
+        --lanes 2 --deadline-min 60
+    python benchmarks/closed_loop_large.py --root ROOT --demos DEMOS --store STORE --ae-store STORE --dry-run
+
+ROOT is a new output folder, DEMOS the collected LIBERO HDF5 demos, STORE the clip store the demos are
+annotated into (made if missing); ``--ae-store`` may name STORE itself or another, finished store (e.g. a
+recipe run's ``RUN/store``) so the autoencoder trains during annotation.
 
 Every step is a ``flip-rl`` command of the ``cpu_hour`` preset (``flip_rl/config.py``). The commands form a
 small dependency graph and run ``--lanes`` at a time, one torch thread each, earliest listed first:
@@ -13,8 +19,8 @@ same number of episodes up to the deadline. No job starts after ``--deadline-min
 finish. A rerun skips finished jobs (``jobs.json``). Prints each job's wall time and writes the pooled
 success table to ``<root>/closed_loop.md`` (``benchmarks/closed_loop_table.py``).
 
-Collect the demos first: ``flip-rl collect --suite libero_10 --task 0 1 --episodes 16 --image-size 64
---workers 2 --out DEMOS`` (it tops up a folder that already holds some demos, skipping their init states).
+Collect the demos first (the first command above; it tops up a folder that already holds some demos,
+skipping their init states).
 """
 
 from __future__ import annotations
@@ -245,6 +251,11 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     root = Path(args.root)
     (root / "logs").mkdir(parents=True, exist_ok=True)
+    if not args.dry_run and not any(Path(args.demos).glob("*.hdf5")):
+        p.error(
+            f"--demos {args.demos}: no .hdf5 demos there; collect them first: flip-rl collect --suite "
+            f"{args.suite} --task {' '.join(map(str, args.tasks))} --episodes 16 --image-size 64 --out DEMOS"
+        )
     if args.ae_store != args.store and not (Path(args.ae_store) / "store.json").exists():
         p.error(f"--ae-store {args.ae_store}: no store.json (expected a finished clip store)")
     jobs = build_jobs(args)

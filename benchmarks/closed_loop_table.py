@@ -1,7 +1,10 @@
 """Pool closed-loop evaluation runs (``flip-rl eval policy``, the recipe's ``eval`` stage) into one success table.
 
-    python benchmarks/closed_loop_table.py --run dp runs/cpu_hour/eval --run f runs/f/eval_off0 runs/f/eval_off20 \
-        --out benchmarks/results/policy_closed_loop.md
+    python benchmarks/closed_loop_table.py --run fv RUN/eval                     # one recipe run's eval stage
+    python benchmarks/closed_loop_table.py --run dp EVAL_DP --run f EVAL_F0 EVAL_F20 --out table.md
+
+RUN is a recipe run directory (``python recipes/flip_libero.py run_dir=RUN``: its ``eval/`` holds the
+closed-loop results); EVAL_* are ``--run-dir`` folders of ``flip-rl eval policy``.
 
 Each ``--run NAME PATH...`` names a row and the eval output directories (or their ``episodes.jsonl`` /
 ``closed_loop.json`` files) whose episodes it pools, e.g. one directory per init-state offset. A directory's

@@ -117,9 +117,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--task", type=int, default=0)
     p.add_argument("--actions", choices=("expert", "random"), default="expert")
     p.add_argument("--collectors", default="Collector,MultiSyncCollector,MultiAsyncCollector")
-    p.add_argument("--out", default="benchmarks/results/collect.md")
+    p.add_argument("--out", default=str(Path(__file__).parent / "results" / "collect.md"))
     args = p.parse_args(argv)
     torch.set_num_threads(1)
+    load0 = os.getloadavg()[0]
     kinds = args.collectors.split(",")
     try:
         import ray  # noqa: F401
@@ -148,7 +149,8 @@ def main(argv: list[str] | None = None) -> int:
         f"Command: `{cmd.strip()}`",
         "",
         f"Machine: {platform.processor() or platform.machine()}, {os.cpu_count()} CPU cores visible (shared with "
-        "other jobs while measured), torch threads 1 per process.",
+        f"other jobs while measured), torch threads 1 per process; load average {load0:.1f} at the start, "
+        f"{os.getloadavg()[0]:.1f} at the end.",
         f"Task: {args.suite} task {args.task}; actions: {args.actions}; {args.frames_per_batch} frames per batch; "
         "rate over the frames after the first batch.",
         "",

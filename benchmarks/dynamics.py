@@ -1,13 +1,18 @@
 """Dynamics-module benchmark on the tiny preset: quality of flip / sc / noflow, and DDIM steps vs quality/time.
 
-    nice python benchmarks/dynamics.py --store /work/data/store_tiny --out benchmarks/results/dynamics.md
+    python recipes/flip_libero.py run_dir=RUN stages=[collect,annotate]   # once: LIBERO demos -> RUN/store
+    nice python benchmarks/dynamics.py --store RUN --out benchmarks/results/dynamics.md
+    nice python benchmarks/dynamics.py --store RUN --autoencoder RUN/autoencoder   # reuse a trained autoencoder
+    nice python benchmarks/dynamics.py --synthetic dynamics.train.steps=5 autoencoder.train.steps=5   # no LIBERO
 
 Trains the autoencoder, then the three variants with the preset's settings, on the store's training
 episodes; evaluates all of them on the same held-out clips (``split="val"``) generated from their
 history with the ground-truth flows: PSNR / SSIM in pixels and latent L2, next to the autoencoder's own
 reconstruction of the ground truth (the ceiling any latent model can reach) and the copy-the-last-
 history-frame baseline. Then, for ``flip``, generation time per clip and quality against the number of
-DDIM steps. ``--synthetic`` (or a store that is not READY by ``--wait-until``) uses write_synthetic_store.
+DDIM steps. ``--store`` is a clip store or a recipe run directory (its ``store/``); ``--synthetic`` writes a
+moving-square store (write_synthetic_store) instead. Everything trains into ``--run-dir`` (default
+``runs/bench_dynamics``), which each run empties first: it must not be a recipe run directory.
 """
 
 from __future__ import annotations
@@ -29,18 +34,23 @@ from flip_rl.trainers import autoencoder as ae_trainer
 from flip_rl.trainers import dynamics as dyn_trainer
 
 
-def wait_for_store(path: Path, until: str | None) -> bool:
-    """Wait for ``path/READY`` until the UTC time ``until`` (HH:MM); True when it is there."""
-    while not (path / "READY").exists():
-        if until is None:
-            return False
-        now = dt.datetime.now(dt.UTC)
-        hh, mm = map(int, until.split(":"))
-        if (now.hour, now.minute) >= (hh, mm):
-            return False
-        print(f"[bench] waiting for {path}/READY (until {until} UTC)", flush=True)
-        time.sleep(60)
-    return True
+def resolve_store(p: argparse.ArgumentParser, path: str) -> Path:
+    """``--store``: a clip store, or a recipe run directory holding one in ``store/``."""
+    for candidate in (Path(path), Path(path) / "store"):
+        if (candidate / "store.json").exists():
+            return candidate
+    p.error(
+        f"--store {path}: neither a clip store (no store.json) nor a recipe run directory with store/; "
+        "make one with `python recipes/flip_libero.py run_dir=RUN stages=[collect,annotate]`"
+    )
+
+
+def check_work_dir(p: argparse.ArgumentParser, path: str) -> Path:
+    """``--run-dir``: this benchmark's own folder (emptied on each run), never a recipe run directory or a store."""
+    work = Path(path)
+    if (work / "stages").is_dir() or (work / "config.json").exists() or (work / "store.json").exists():
+        p.error(f"--run-dir {path}: a recipe run directory or a store; name a folder of this benchmark's own")
+    return work
 
 
 def fmt(x: float, nd: int = 2) -> str:
@@ -49,12 +59,14 @@ def fmt(x: float, nd: int = 2) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--store", default="/work/data/store_tiny")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--store", help="a clip store, or a recipe run directory RUN (uses RUN/store)")
+    src.add_argument("--synthetic", action="store_true", help="use write_synthetic_store instead of --store")
     p.add_argument(
-        "--wait-until", default=None, help="UTC HH:MM to wait for <store>/READY before falling back"
+        "--run-dir",
+        default="runs/bench_dynamics",
+        help="where everything trains (emptied first; made if missing)",
     )
-    p.add_argument("--synthetic", action="store_true", help="use write_synthetic_store instead of --store")
-    p.add_argument("--run-dir", default="/tmp/flip_bench_dynamics")
     p.add_argument("--out", default="benchmarks/results/dynamics.md")
     p.add_argument(
         "--variants",
@@ -76,15 +88,19 @@ def main(argv: list[str] | None = None) -> int:
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
     cpu0, wall0 = time.process_time(), time.perf_counter()
+    load0 = os.getloadavg()[0]
+    run = check_work_dir(p, args.run_dir)
+    store_path = None if args.synthetic else resolve_store(p, args.store)
+    if args.autoencoder and not (Path(args.autoencoder) / "ckpt").is_dir():
+        p.error(
+            f"--autoencoder {args.autoencoder}: no ckpt/ (expected a trained autoencoder run, e.g. RUN/autoencoder)"
+        )
     cfg = load_config("tiny", args.overrides)
-    run = Path(args.run_dir)
     shutil.rmtree(run, ignore_errors=True)
-    store_path = Path(args.store)
-    synthetic = args.synthetic or not wait_for_store(store_path, args.wait_until)
-    if synthetic:
+    if args.synthetic:
         from flip_rl.testing.stores import write_synthetic_store
 
-        print(f"[bench] {store_path}/READY not there: using write_synthetic_store", flush=True)
+        print("[bench] --synthetic: using write_synthetic_store", flush=True)
         store = write_synthetic_store(
             run / "store",
             tasks=2,
@@ -99,7 +115,7 @@ def main(argv: list[str] | None = None) -> int:
         )
         store_desc = (
             f"synthetic (write_synthetic_store: moving squares, 2 tasks × 4 episodes × 40-43 frames, "
-            f"{cfg.env.image_size} px, {len(cfg.env.views)} views) — the shared store was not ready"
+            f"{cfg.env.image_size} px, {len(cfg.env.views)} views), not LIBERO"
         )
     else:
         store = ae_trainer.open_store(store_path, cfg)
@@ -189,7 +205,8 @@ def main(argv: list[str] | None = None) -> int:
         "",
         f"Command: `nice python benchmarks/dynamics.py {' '.join(sys.argv[1:])}`  ",
         f"Run {dt.datetime.now(dt.UTC).strftime('%Y-%m-%d %H:%M UTC')} on {platform.processor() or platform.machine()}, "
-        f"{os.cpu_count()} cores shared with other jobs, torch {torch.__version__}, {args.threads} threads; "
+        f"{os.cpu_count()} CPU cores, no GPU used, load average {load0:.1f} at the start and "
+        f"{os.getloadavg()[0]:.1f} at the end, torch {torch.__version__}, {args.threads} threads; "
         f"benchmark total {wall / 60:.1f} min wall, {cpu / 60:.1f} min CPU of this process.",
         "",
         f"Store: {store_desc}: {n_train} train episodes ({frames_train} frames), {n_val} held-out episodes "

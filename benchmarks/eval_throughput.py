@@ -2,7 +2,10 @@
 
     OMP_NUM_THREADS=1 python benchmarks/eval_throughput.py                          # 1 vs 2 workers, 4 × 100 steps
     OMP_NUM_THREADS=1 python benchmarks/eval_throughput.py --episodes 2 --max-steps 20   # a smoke run
-    OMP_NUM_THREADS=1 python benchmarks/eval_throughput.py --policy runs/tiny/policy     # a trained policy
+    OMP_NUM_THREADS=1 python benchmarks/eval_throughput.py --policy RUN/policy           # a trained policy
+
+RUN is a recipe run directory with a trained policy (``python recipes/flip_libero.py run_dir=RUN``, at least
+up to its ``train_policy`` stage; a policy that plans also needs RUN's action, dynamics and value modules).
 
 Runs :func:`~flip_rl.evaluation.closed_loop.evaluate_closed_loop` (no out_dir, no videos) on the same
 episodes (task, init states ``--init-state-offset`` on, step limit ``--max-steps``) once per worker count,
@@ -38,6 +41,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--out", default=None, help="also append the table here (markdown)")
     command = sys.argv[1:] if argv is None else list(argv)
     args = p.parse_args(command)
+    if args.policy is not None and not os.path.exists(args.policy):
+        p.error(f"--policy {args.policy}: no such policy run or checkpoint (e.g. RUN/policy of a recipe run)")
     torch.set_num_threads(1)
     from flip_rl.config import load_config
     from flip_rl.evaluation.closed_loop import evaluate_closed_loop, make_agent

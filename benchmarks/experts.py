@@ -14,6 +14,8 @@ from __future__ import annotations
 import argparse
 import datetime as dt
 import multiprocessing as mp
+import os
+import platform
 import shlex
 import sys
 import time
@@ -93,8 +95,9 @@ def table(rows: list[dict], command: str, started: str, wall: float) -> str:
         "Episode i resets with NumPy seed SEED + i (`--seed`, default 0): it places the jointless fixtures "
         "LIBERO's init states do not hold (task 5's caddy, within 6 cm). "
         "Length: steps to the first success (all steps if never successful), after 20 unrecorded settle "
-        "steps. s/episode includes the settle steps and the steps after the first success; the machine's "
-        "2 cores were shared with other jobs, so times are upper bounds.",
+        "steps. s/episode includes the settle steps and the steps after the first success. "
+        f"Machine: {platform.machine()}, {os.cpu_count()} CPU cores, load average {os.getloadavg()[0]:.1f} "
+        "when this file was written; other jobs on the machine make the times upper bounds.",
         "",
         "| task | language | init states | success | held after release | mean length (steps) "
         "| s / episode | ms / step | failed init states |",

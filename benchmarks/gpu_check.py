@@ -2,7 +2,7 @@
 
     python benchmarks/gpu_check.py                  # CUDA, preset=paper shapes; sized for ~8 min on one H100
     python benchmarks/gpu_check.py --cpu-smoke      # the same checks at tiny sizes on the CPU (~1 min)
-    python benchmarks/gpu_check.py --modules action,plan --steps 5 --budget 300 --work /tmp/gpu_check
+    python benchmarks/gpu_check.py --modules action,plan --steps 5 --budget 300 --work WORK   # keep WORK's files
 
 From a small synthetic store of the preset's shapes (paper: 128 px, 2 views, history 16, L 16, 23×23 points,
 384-d language), for fp32 and then bf16 autocast, each module (autoencoder, action, dynamics, value, policy)

@@ -1,7 +1,8 @@
 """Planner speed: one planning step, batched vs literal loop and our sampler vs the official FLIP setting.
 
     python benchmarks/planner.py                                  # random tiny-preset modules, CPU
-    python benchmarks/planner.py --run-dir runs/tiny --store STORE --out benchmarks/results/planner.json
+    python recipes/flip_libero.py run_dir=RUN stages=[collect,annotate,train_autoencoder,train_action,train_dynamics,train_value]
+    python benchmarks/planner.py --run-dir RUN --out benchmarks/results/planner.json   # RUN's modules and RUN/store
 
 Every timed row is the median and min-max (and IQR) of ``--repeats`` calls after ``--warmup`` untimed
 ones, all in this one process; the rows of one B×A are timed interleaved, repeat by repeat, with the same
@@ -11,8 +12,9 @@ seeds. Rows: the batched planner and the literal loop (Algorithm 1 as written) w
 world-model module (its FLOPs counted with ``FlopCounterMode``, FLOP/s as a fraction of a large fp32
 matmul's, timed here) and the matmul itself. Each planning row gives the VAE decode's and the DiT's share
 of its time. With ``--store`` the plans start from a demo's first frame and get their PSNR against its
-real future frames; modules come from ``--run-dir RUN/{action,dynamics,value}`` or are the tiny preset's,
-randomly initialised (then timings hold and PSNR is meaningless).
+real future frames; modules come from ``--run-dir RUN/{action,dynamics,value}`` (a recipe run directory;
+``--store`` then defaults to ``RUN/store``) or are the tiny preset's, randomly initialised (then timings hold
+and PSNR is meaningless).
 """
 
 from __future__ import annotations
@@ -166,8 +168,6 @@ def build(args: argparse.Namespace, cfg: FlipConfig) -> tuple[FlipWorldModelEnv,
 
         store = ClipStore.open(args.store, history=cfg.data.history)
     if args.run_dir:
-        if store is None:
-            raise SystemExit("--run-dir needs --store (the data shapes come from the store's meta)")
         wm = load_world_model(args.run_dir, cfg.planner, args.device)
         source = f"trained checkpoints from {args.run_dir}"
     else:
@@ -429,7 +429,9 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument(
         "--run-dir", "--ckpt-dir", dest="run_dir", help="RUN with action/, dynamics/, value/ checkpoints"
     )
-    p.add_argument("--store", default=None, help="clip store: data shapes, the start frame, PSNR")
+    p.add_argument(
+        "--store", default=None, help="clip store: data shapes, the start frame, PSNR (default: RUN/store)"
+    )
     p.add_argument("--sizes", nargs="+", default=["2x2", "4x4", "8x8"], help="B×A for batched vs loop")
     p.add_argument("--official-sizes", nargs="+", default=["2x2", "4x4"], help="B×A for --sampler/--steps")
     p.add_argument("--sampler", default="ddpm", help="the compared sampler (official FLIP: ddpm)")
@@ -446,6 +448,20 @@ def main(argv: list[str] | None = None) -> int:
         "overrides", nargs="*", default=[], help="config overrides, e.g. planner.num_inference_steps=10"
     )
     args = p.parse_args(argv)
+    if args.run_dir:
+        run = Path(args.run_dir)
+        missing = [m for m in MODULES if not (run / m).is_dir()]
+        if missing:
+            p.error(
+                f"--run-dir {run}: no trained {', '.join(missing)} (expected RUN/<module>/ of a recipe run: "
+                "python recipes/flip_libero.py run_dir=RUN)"
+            )
+        if args.store is None:
+            if not (run / "store" / "store.json").exists():
+                p.error(f"--run-dir {run}: no store/ there; name the clip store with --store STORE")
+            args.store = str(run / "store")
+    if args.store and not (Path(args.store) / "store.json").exists():
+        p.error(f"--store {args.store}: not a clip store (no store.json)")
     if args.threads is not None:
         torch.set_num_threads(args.threads)
     cfg = load_config(args.preset, list(args.overrides))

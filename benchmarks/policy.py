@@ -6,14 +6,20 @@ DDIM-sampled chunks on held-out chunks for several step counts, with the time pe
 mean-action baseline. Prints one table and writes it, with the command, to
 ``benchmarks/results/policy.md``.
 
-    python benchmarks/policy.py --store STORE --steps 400 --variants dp f fv
+    python recipes/flip_libero.py run_dir=RUN stages=[collect,annotate]   # once: LIBERO demos -> RUN/store
+    python benchmarks/policy.py --store RUN --steps 400 --variants dp f fv
     python benchmarks/policy.py --synthetic --steps 300        # a write_synthetic_store instead of LIBERO
+
+``--store`` is a clip store or a recipe run directory (its ``store/``). The variants train into ``--run-dir``
+(default ``runs/bench_policy``, made if missing; a rerun resumes each variant's training).
 """
 
 from __future__ import annotations
 
 import argparse
 import datetime as dt
+import os
+import platform
 import shlex
 import sys
 import time
@@ -26,23 +32,46 @@ from flip_rl.io import write_text_atomic
 from flip_rl.trainers.policy import evaluate, train
 
 
+def resolve_store(p: argparse.ArgumentParser, path: str) -> Path:
+    """``--store``: a clip store, or a recipe run directory holding one in ``store/``."""
+    for candidate in (Path(path), Path(path) / "store"):
+        if (candidate / "store.json").exists():
+            return candidate
+    p.error(
+        f"--store {path}: neither a clip store (no store.json) nor a recipe run directory with store/; "
+        "make one with `python recipes/flip_libero.py run_dir=RUN stages=[collect,annotate]`"
+    )
+
+
+def check_work_dir(p: argparse.ArgumentParser, path: str) -> Path:
+    """``--run-dir``: this benchmark's own folder, never a recipe run directory or a store."""
+    work = Path(path)
+    if (work / "stages").is_dir() or (work / "config.json").exists() or (work / "store.json").exists():
+        p.error(f"--run-dir {path}: a recipe run directory or a store; name a folder of this benchmark's own")
+    return work
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     src = p.add_mutually_exclusive_group(required=True)
-    src.add_argument("--store")
+    src.add_argument("--store", help="a clip store, or a recipe run directory RUN (uses RUN/store)")
     src.add_argument("--synthetic", action="store_true")
     p.add_argument("--variants", nargs="+", default=["dp", "f", "v", "fv"])
     p.add_argument("--steps", type=int, default=400)
     p.add_argument("--ddim", type=int, nargs="+", default=[1, 2, 4, 8, 16, 32])
     p.add_argument("--eval-batches", type=int, default=8)
-    p.add_argument("--run-dir", default="runs/bench_policy")
+    p.add_argument(
+        "--run-dir", default="runs/bench_policy", help="where the variants train (made if missing)"
+    )
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--out", default="benchmarks/results/policy.md")
     p.add_argument("--preset", default="tiny")
     p.add_argument("overrides", nargs="*", default=[])
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    store = args.store
+    load0 = os.getloadavg()[0]
+    check_work_dir(p, args.run_dir)
+    store = None if args.synthetic else str(resolve_store(p, args.store))
     overrides = list(args.overrides)
     if args.synthetic:
         from flip_rl.testing.stores import write_synthetic_store
@@ -88,7 +117,9 @@ def main(argv: list[str] | None = None) -> int:
     text = (
         f"# Policy benchmark ({dt.datetime.now(dt.UTC):%Y-%m-%d %H:%M} UTC)\n\n`{command}`\n\n"
         f"store: {store}; {rows[0][3]['chunks'] if rows else 0} held-out chunks; "
-        f"threads {args.threads}; MSE in env action units over labelled steps\n\n{table}\n"
+        f"threads {args.threads}; MSE in env action units over labelled steps\n\n"
+        f"Machine: {platform.machine()}, {os.cpu_count()} CPU cores, no GPU used; load average {load0:.1f} at "
+        f"the start, {os.getloadavg()[0]:.1f} at the end.\n\n{table}\n"
     )
     write_text_atomic(Path(args.out), text)
     return 0

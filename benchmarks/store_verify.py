@@ -2,7 +2,10 @@
 with and without ``verify``, and a whole ``verify()`` pass.
 
     python benchmarks/store_verify.py                      # a synthetic store of the tiny preset's shape
-    python benchmarks/store_verify.py --store STORE --batches 300
+    python benchmarks/store_verify.py --store RUN --batches 300    # RUN/store of a recipe run, or a store
+
+``--store`` is a clip store or a recipe run directory (its ``store/``: ``python recipes/flip_libero.py
+run_dir=RUN stages=[collect,annotate]``); without it a synthetic store is written to a temporary folder.
 
 A verifying store checks each episode the first time a batch reads it (crc32 of its rows), then remembers it:
 the cost is one pass over the store per store object, spread over the first batches. Prints wall and CPU
@@ -32,11 +35,20 @@ def _timed(fn, repeats: int) -> tuple[float, float]:
 
 def main() -> None:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--store", default=None, help="an existing store (default: a synthetic one, tiny shape)")
+    p.add_argument(
+        "--store", default=None, help="a clip store or a recipe run directory (default: a synthetic store)"
+    )
     p.add_argument("--batches", type=int, default=200)
     p.add_argument("--batch-size", type=int, default=32)
     p.add_argument("--episodes", type=int, default=12, help="synthetic store: episodes (of ~150 frames)")
     args = p.parse_args()
+    if args.store is not None:
+        found = [c for c in (Path(args.store), Path(args.store) / "store") if (c / "store.json").exists()]
+        if not found:
+            p.error(
+                f"--store {args.store}: neither a clip store (no store.json) nor a recipe run directory with store/"
+            )
+        args.store = str(found[0])
     torch.set_num_threads(1)
     with tempfile.TemporaryDirectory() as tmp:
         if args.store is None:

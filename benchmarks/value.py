@@ -5,8 +5,15 @@ fraction of steps where the value drops, total variation over range), the succes
 exist, the goal-state margin over another task's instruction, and training time; writes them with the
 command to ``benchmarks/results/value.md`` and the curves to ``benchmarks/results/value_curves.png``.
 
-    nice python benchmarks/value.py --store /work/data/store_tiny
-    nice python benchmarks/value.py --synthetic        # no real store: write_synthetic_store (say so)
+    python recipes/flip_libero.py run_dir=RUN stages=[collect,annotate]   # once: LIBERO demos -> RUN/store
+    nice python benchmarks/value.py --store RUN --failures RUN/demos/failures
+    nice python benchmarks/value.py --synthetic value.train.steps=5 --results OUT   # no LIBERO: write_synthetic_store
+
+``--store`` is a clip store or a recipe run directory (its ``store/``); ``--failures`` a folder of LIBERO HDF5
+files holding failed episodes (collection keeps the expert's failed attempts in ``DEMOS/failures``, so a
+recipe run has ``RUN/demos/failures`` when an attempt failed). The two values train into ``--run-dir``
+(default ``runs/bench_value``, made if missing); ``--results`` (default ``benchmarks/results``) receives
+value.md, value.json and value_curves.png.
 """
 
 from __future__ import annotations
@@ -14,6 +21,8 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import os
+import platform
 import shlex
 import sys
 import time
@@ -27,6 +36,25 @@ from flip_rl.trainers.value import curve_episodes, load_value_module, open_store
 from flip_rl.viz.values import plot_value_curves
 
 RESULTS = Path(__file__).resolve().parent / "results"
+
+
+def resolve_store(p: argparse.ArgumentParser, path: str) -> Path:
+    """``--store``: a clip store, or a recipe run directory holding one in ``store/``."""
+    for candidate in (Path(path), Path(path) / "store"):
+        if (candidate / "store.json").exists():
+            return candidate
+    p.error(
+        f"--store {path}: neither a clip store (no store.json) nor a recipe run directory with store/; "
+        "make one with `python recipes/flip_libero.py run_dir=RUN stages=[collect,annotate]`"
+    )
+
+
+def check_work_dir(p: argparse.ArgumentParser, path: str) -> Path:
+    """``--run-dir``: this benchmark's own folder, never a recipe run directory or a store."""
+    work = Path(path)
+    if (work / "stages").is_dir() or (work / "config.json").exists() or (work / "store.json").exists():
+        p.error(f"--run-dir {path}: a recipe run directory or a store; name a folder of this benchmark's own")
+    return work
 
 
 class WithFailures:
@@ -97,17 +125,21 @@ def _fmt(v: float) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--store", default="/work/data/store_tiny")
-    p.add_argument("--synthetic", action="store_true", help="use write_synthetic_store instead of --store")
+    src = p.add_mutually_exclusive_group(required=True)
+    src.add_argument("--store", help="a clip store, or a recipe run directory RUN (uses RUN/store)")
+    src.add_argument("--synthetic", action="store_true", help="use write_synthetic_store instead of --store")
     p.add_argument("--failures", default=None, help="folder of LIBERO HDF5 files with failed episodes (AUC)")
-    p.add_argument("--run-dir", default="/tmp/flip_value_bench")
+    p.add_argument("--run-dir", default="runs/bench_value", help="where the values train (made if missing)")
     p.add_argument("--clip-lengths", type=int, nargs="+", default=[1, 4])
     p.add_argument("--threads", type=int, default=1)
     p.add_argument("--results", default=str(RESULTS))
     p.add_argument("overrides", nargs="*", default=[], help="config overrides, e.g. value.train.steps=300")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
-    run_dir = Path(args.run_dir)
+    load0 = os.getloadavg()[0]
+    run_dir = check_work_dir(p, args.run_dir)
+    if args.failures and not sorted(Path(args.failures).glob("*.hdf5")):
+        p.error(f"--failures {args.failures}: no .hdf5 files there")
 
     if args.synthetic:
         from flip_rl.testing.stores import write_synthetic_store
@@ -117,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
             write_synthetic_store(store_path, tasks=2, episodes_per_task=5, length=40, image_size=64, views=2)
         source = f"write_synthetic_store({store_path}) — NOT LIBERO data"
     else:
-        store_path = Path(args.store)
+        store_path = resolve_store(p, args.store)
         source = f"{store_path}"
     store = open_store(store_path)
     n_train, n_val = len(store.episode_ids("train")), len(store.episode_ids("val"))
@@ -167,6 +199,7 @@ def main(argv: list[str] | None = None) -> int:
                 module.value_curve(view_pixels(rows, module.network.view, eid), language[task])
             )
     out_dir = Path(args.results)
+    out_dir.mkdir(parents=True, exist_ok=True)
     png = plot_value_curves(curves, out_dir / "value_curves.png", titles, first.value_scale)
 
     any_res = next(iter(results.values()))
@@ -179,6 +212,8 @@ def main(argv: list[str] | None = None) -> int:
         f"Store: {source} — {n_train} train / {n_val} val episodes, metrics on the {any_res['split']} split's "
         f"successful episodes {any_res['episodes']}; {any_res['n_failures']} failed episodes for the AUC.",
         f"Training: tiny preset, {any_res['steps']} steps each, same seed; {torch.get_num_threads()} CPU thread(s).",
+        f"Machine: {platform.machine()}, {os.cpu_count()} CPU cores, no GPU used; load average {load0:.1f} at the "
+        f"start, {os.getloadavg()[0]:.1f} at the end.",
         "",
         table,
         "",
