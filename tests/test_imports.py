@@ -90,3 +90,97 @@ def test_the_walk_sees_function_imports():
     src = "def f():\n    import flip_rl.io\n    from flip_rl import errors\n    importlib.import_module(f'flip_rl.{x}')\n"
     mods = [m for n in ast.walk(ast.parse(src)) for m in _imported(n)]
     assert mods == ["flip_rl.io", "flip_rl", "flip_rl."]
+
+
+def _module_name(rel: str) -> str:
+    """``viz/plan_video.py`` -> ``flip_rl.viz.plan_video`` (a package's ``__init__.py`` -> the package)."""
+    parts = ["flip_rl", *rel.removesuffix(".py").split("/")]
+    return ".".join(parts[:-1] if parts[-1] == "__init__" else parts)
+
+
+def _absolute(node: ast.ImportFrom, rel: str) -> str:
+    """The module an import-from names, relative imports resolved against the file ``rel``."""
+    if not node.level:
+        return node.module or ""
+    package = _module_name(rel).split(".")
+    if not rel.endswith("__init__.py"):
+        package = package[:-1]
+    base = package[: len(package) - (node.level - 1)]
+    return ".".join(base + ([node.module] if node.module else []))
+
+
+def _is_module(name: str) -> bool:
+    """Whether ``flip_rl.a.b`` names a module or package of flip_rl (not a function or class in one)."""
+    path = PACKAGE.parent.joinpath(*name.split("."))
+    return path.with_suffix(".py").is_file() or (path / "__init__.py").is_file()
+
+
+def _private(name: str) -> bool:
+    return name.startswith("_") and not (name.startswith("__") and name.endswith("__"))
+
+
+def private_imports_across_modules(files: dict[str, str]) -> list[str]:
+    """``flip_rl/<file>:<line>: <module>.<name>`` for each private name (a leading underscore, not a dunder)
+    that a file of ``files`` (path relative to flip_rl/ -> source) takes from another flip_rl module: as
+    ``from flip_rl.x import _name``, or as ``x._name`` on a flip_rl module it imported."""
+    found = []
+    for rel, source in files.items():
+        here = _module_name(rel)
+        modules: dict[str, str] = {}  # local name -> the flip_rl module it is bound to
+        tree = ast.parse(source, filename=rel)
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Import):
+                for a in node.names:
+                    if _is_own(a.name):
+                        modules[a.asname or a.name] = a.name
+            elif isinstance(node, ast.ImportFrom):
+                module = _absolute(node, rel)
+                if not _is_own(module):
+                    continue
+                for a in node.names:
+                    if _private(a.name) and module != here:
+                        found.append(f"flip_rl/{rel}:{node.lineno}: from {module} import {a.name}")
+                    elif _is_module(f"{module}.{a.name}"):
+                        modules[a.asname or a.name] = f"{module}.{a.name}"
+        for node in ast.walk(tree):
+            if isinstance(node, ast.Attribute) and _private(node.attr):
+                owner = ast.unparse(node.value)
+                module = modules.get(owner) or (owner if owner in modules.values() else None)
+                if module is not None and module != here:
+                    found.append(f"flip_rl/{rel}:{node.lineno}: {module}.{node.attr}")
+    return found
+
+
+def test_no_module_takes_a_private_name_from_another():
+    """A name used across modules is public (no leading underscore, documented); a private one stays in its
+    module, so renaming or removing it breaks nothing elsewhere."""
+    files = {p.relative_to(PACKAGE).as_posix(): p.read_text() for p in sorted(PACKAGE.rglob("*.py"))}
+    bad = private_imports_across_modules(files)
+    assert not bad, "make these public in the module that defines them (or move them):\n" + "\n".join(bad)
+
+
+def test_the_private_name_check_sees_each_form():
+    """From-imports (absolute and relative) and attribute access on an imported module are caught; a
+    module's own private names, dunders and other packages' private names are not."""
+    files = {
+        "evaluation/a.py": (
+            "from flip_rl.viz.plan_video import _hwc, draw_tracks\n"
+            "from ..viz import media\n"
+            "import flip_rl.io as fio\n"
+            "from . import closed_loop\n"
+            "from torch import _C\n"
+            "from flip_rl import __version__\n"
+            "import flip_rl.viz.flows\n"
+            "x = media._private(1) + fio._lock + closed_loop._env + _C._own + flip_rl.viz.flows._f\n"
+            "def _mine():\n    return _mine.__name__\n"
+        ),
+        "viz/__init__.py": "from .media import _helper\n",
+    }
+    assert sorted(private_imports_across_modules(files)) == [
+        "flip_rl/evaluation/a.py:1: from flip_rl.viz.plan_video import _hwc",
+        "flip_rl/evaluation/a.py:8: flip_rl.evaluation.closed_loop._env",
+        "flip_rl/evaluation/a.py:8: flip_rl.io._lock",
+        "flip_rl/evaluation/a.py:8: flip_rl.viz.flows._f",
+        "flip_rl/evaluation/a.py:8: flip_rl.viz.media._private",
+        "flip_rl/viz/__init__.py:1: from flip_rl.viz.media import _helper",
+    ]

@@ -64,8 +64,8 @@ from flip_rl.io import exclusive_lock, write_text_atomic
 from flip_rl.planners.beam_search import BeamSearchPlanner
 from flip_rl.planners.factory import WorldShapes, load_world_model, make_world_model_env
 from flip_rl.trainers.policy import load_policy
-from flip_rl.viz.media import write_mp4
-from flip_rl.viz.plan_video import _hwc, draw_tracks
+from flip_rl.viz.media import frame_to_hwc, write_mp4
+from flip_rl.viz.plan_video import draw_tracks
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -258,11 +258,11 @@ def episode_frames(
     for t in range(pixels.shape[0]):
         if replanned[t]:
             plan_i, since = min(plan_i + 1, len(plans) - 1), 0
-        cols = [_hwc(pixels[t, v], scale) for v in range(pixels.shape[1])]
+        cols = [frame_to_hwc(pixels[t, v], scale) for v in range(pixels.shape[1])]
         if 0 <= plan_i < len(plans) and "video" in plans[plan_i]:
             video, flow = plans[plan_i]["video"], plans[plan_i].get("flow")
             j = min(since, video.shape[0] - 1)
-            img = _hwc(video[j, 0], scale)
+            img = frame_to_hwc(video[j, 0], scale)
             cols.append(img)
             if flow is not None:
                 cols.append(draw_tracks(img.copy(), flow[0].transpose(0, 1), j, scale))
@@ -581,10 +581,13 @@ def _libero_init_state_count(suite: str) -> Callable[[int], int]:
     return count
 
 
-def _libero_agent_env(
+def libero_agent_env(
     cfg: FlipConfig, suite: str, image_size: int, offset: int, task_id: int, init_ids: list[int]
 ) -> AgentEnv:
-    """``make_agent_env`` with the task and init states last (picklable with ``functools.partial``)."""
+    """:func:`make_agent_env` with the task and init states last, the ``make_env(task_id, init_state_ids)``
+    of :func:`evaluate_closed_loop` once ``functools.partial`` binds the rest (a module-level function, so
+    the partial pickles into env worker processes). ``image_size``: H = W of the policy's frames, px;
+    ``offset``: the first init state; ``init_ids``: the init states the env cycles through, in order."""
     return make_agent_env(cfg, suite, task_id, image_size, offset, init_ids)
 
 
@@ -715,7 +718,7 @@ def evaluate_closed_loop(
         agent = make_agent(cfg, policy_ckpt, world_model_dir, device=cfg.device)
     agent.record_plans = video_dir is not None
     if make_env is None:
-        make_env = functools.partial(_libero_agent_env, cfg, suite, agent.policy.dims.image_size, offset)
+        make_env = functools.partial(libero_agent_env, cfg, suite, agent.policy.dims.image_size, offset)
 
     wanted = list(range(offset, offset + episodes))
     threads = torch.get_num_threads()

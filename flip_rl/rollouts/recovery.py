@@ -41,7 +41,7 @@ from flip_rl.envs.experts.rollout import make_state_env
 from flip_rl.envs.experts.scene import Scene
 from flip_rl.envs.libero import START_STATE_BASE
 from flip_rl.errors import InputError
-from flip_rl.evaluation.closed_loop import _libero_agent_env, make_agent, run_task_parallel
+from flip_rl.evaluation.closed_loop import libero_agent_env, make_agent, run_task_parallel
 from flip_rl.io import write_text_atomic
 from flip_rl.rollouts.demos import collect_task
 
@@ -124,7 +124,7 @@ def run_policy_episodes(
     """One closed-loop episode of the policy per init state; (results, init state -> steps kept)."""
     agent = make_agent(cfg, policy_ckpt, device=cfg.device)
     make_env = functools.partial(
-        _libero_agent_env, cfg, suite, agent.policy.dims.image_size, 0, int(task_id), list(init_states)
+        libero_agent_env, cfg, suite, agent.policy.dims.image_size, 0, int(task_id), list(init_states)
     )
     kept: dict[int, Any] = {}
 

@@ -1,15 +1,29 @@
-"""Writing pictures and videos: RGB uint8 H×W×3 frames → PNG / mp4 (OpenCV's mp4v), atomically."""
+"""Writing pictures and videos: RGB uint8 H×W×3 frames → PNG / mp4 (OpenCV's mp4v), atomically; a tensor's
+3×H×W frame → such an array (:func:`frame_to_hwc`)."""
 
 from __future__ import annotations
 
 import os
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from flip_rl.errors import InputError
 from flip_rl.io import atomic_path
+
+if TYPE_CHECKING:
+    import torch
+
+
+def frame_to_hwc(frame: torch.Tensor, scale: int = 1) -> np.ndarray:
+    """One RGB frame as the tensors hold it, 3×H×W (uint8 values; any device), → the RGB uint8 array the
+    writers take, (scale·H)×(scale·W)×3, each pixel repeated as a scale×scale block (nearest neighbour)."""
+    img = np.ascontiguousarray(frame.permute(1, 2, 0).cpu().numpy().astype(np.uint8))
+    if scale == 1:
+        return img
+    return cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
 
 
 def write_mp4(path: str | os.PathLike, frames: list[np.ndarray], fps: int = 8) -> Path:

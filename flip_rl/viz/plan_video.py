@@ -15,6 +15,8 @@ import cv2
 import numpy as np
 import torch
 
+from flip_rl.viz.media import frame_to_hwc
+
 _TRACK_COLOURS = [
     (230, 25, 75),
     (60, 180, 75),
@@ -25,11 +27,6 @@ _TRACK_COLOURS = [
     (70, 240, 240),
     (240, 50, 230),
 ]
-
-
-def _hwc(frame: torch.Tensor, scale: int) -> np.ndarray:
-    img = frame.permute(1, 2, 0).cpu().numpy().astype(np.uint8)
-    return cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
 
 
 def draw_tracks(image: np.ndarray, tracks: torch.Tensor, upto: int, scale: int) -> np.ndarray:
@@ -96,10 +93,10 @@ def plan_video_frames(
         for i in range(length):
             cols = []
             for v in range(views):
-                top = draw_tracks(_hwc(videos[t, i, v], scale), flows[t, v].transpose(0, 1), i, scale)
+                top = draw_tracks(frame_to_hwc(videos[t, i, v], scale), flows[t, v].transpose(0, 1), i, scale)
                 j = t * length + i
                 if real is not None and j < real.shape[0]:
-                    bottom = _hwc(real[j, v], scale)
+                    bottom = frame_to_hwc(real[j, v], scale)
                 else:
                     bottom = np.zeros((s, s, 3), np.uint8)
                 cols.append(np.concatenate([top, bottom], axis=0))
