@@ -2,6 +2,7 @@
 
     spec = DataSpec.from_store(store, history=cfg.data.history)   # a ClipStore (or its path)
     spec = DataSpec.from_meta(store.meta, history=2)               # the meta dict alone
+    spec = DataSpec.from_policy_dims(policy.dims)                  # a trained policy's saved dims
     spec.image_size, spec.views, spec.horizon, spec.num_points, spec.embedding_dim
 
 Trainers, planners and benchmarks build their modules' shapes from one :class:`DataSpec`.
@@ -9,6 +10,7 @@ Trainers, planners and benchmarks build their modules' shapes from one :class:`D
 
 from __future__ import annotations
 
+import math
 import numbers
 import os
 from dataclasses import dataclass
@@ -100,6 +102,48 @@ class DataSpec:
             action_dim=count("action_dim", meta.get("action_dim", ACTION_DIM)),
             view_names=names,
         )
+
+    @classmethod
+    def from_policy_dims(cls, dims: Any, source: str = "policy dims") -> DataSpec:
+        """The spec a policy was trained on, from the dims its checkpoint saved (a
+        :class:`~flip_rl.modules.policy.PolicyDims`, or any object with its fields: history, views,
+        image_size, proprio_dim, embedding_dim, plan_horizon, num_points, action_dim), for code that holds a
+        trained policy but not its store. The inverse of ``PolicyDims.from_spec``: horizon L = plan_horizon,
+        num_points K, grid G = √K (the store tracks a G×G grid per view, so K must be a square); the view
+        names are not saved (``()``). A missing or malformed field is an InputError naming ``source``."""
+        fields = (
+            "history",
+            "views",
+            "image_size",
+            "proprio_dim",
+            "embedding_dim",
+            "plan_horizon",
+            "num_points",
+        )
+        missing = [f for f in fields if not hasattr(dims, f)]
+        if missing:
+            raise InputError(
+                f"{source}: {type(dims).__name__} has no {missing[0]!r}; expected {', '.join(fields)}"
+            )
+        num_points = dims.num_points
+        if not _is_count(num_points):
+            raise InputError(f"{source}: num_points={num_points!r}; expected an integer >= 1")
+        grid = math.isqrt(int(num_points))
+        if grid * grid != num_points:
+            raise InputError(
+                f"{source}: num_points={num_points}; expected a square (K = G² points of a G×G grid)"
+            )
+        meta = {
+            "image_size": dims.image_size,
+            "views": dims.views,
+            "grid": grid,
+            "horizon": dims.plan_horizon,
+            "num_points": num_points,
+            "embedding_dim": dims.embedding_dim,
+            "proprio_dim": dims.proprio_dim,
+            "action_dim": getattr(dims, "action_dim", ACTION_DIM),
+        }
+        return cls.from_meta(meta, dims.history, source)
 
     @classmethod
     def from_store(cls, store: Any, history: int | None = None, *, flows: bool = True) -> DataSpec:

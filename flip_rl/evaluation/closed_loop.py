@@ -57,6 +57,7 @@ from flip_rl.checkpoint import CheckpointError, read_meta, tensors_crc
 from flip_rl.config import FlipConfig
 from flip_rl.data.language import make_language_encoder
 from flip_rl.data.schema import ACTION, FIXTURE_POSE, PIXELS, SIM_STATE
+from flip_rl.data.spec import DataSpec
 from flip_rl.envs import libero_tasks
 from flip_rl.envs.libero import make_libero_env
 from flip_rl.errors import InputError
@@ -190,8 +191,9 @@ def make_agent(
     if policy.network.use_flow or policy.network.use_video:
         if world_model_dir is None:
             raise InputError(f"policy variant {policy.cfg.variant!r} plans: give the world model --ckpt-dir")
-        d = policy.dims
-        shapes = WorldShapes(d.history, d.views, d.image_size, d.plan_horizon, d.num_points, d.embedding_dim)
+        # the shapes the planner's env produces: the policy's store's, from the dims its checkpoint saved
+        spec = DataSpec.from_policy_dims(policy.dims, f"policy {str(policy_ckpt)!r} dims")
+        shapes = WorldShapes.from_spec(spec)
         world_model = load_world_model(world_model_dir, cfg.planner, device=device)
         planner = BeamSearchPlanner(make_world_model_env(world_model, shapes, seed=cfg.seed), cfg.planner)
     return ActingAgent(

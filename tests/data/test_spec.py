@@ -133,3 +133,23 @@ def test_an_episode_store_without_flows(store) -> None:
     assert (spec.image_size, spec.embedding_dim) == (32, store.meta["embedding_dim"])
     with pytest.raises(InputError, match="horizon"):  # flow fields present are still checked
         DataSpec.from_meta({**meta, "grid": 4}, history=2, flows=False)
+
+
+def test_the_spec_of_a_policy_is_read_back_from_its_saved_dims(store) -> None:
+    """DataSpec.from_policy_dims inverts PolicyDims.from_spec (less the view names, which dims do not
+    keep), so code holding only a trained policy derives its world-model shapes from the one spec."""
+    from flip_rl.modules.policy import PolicyDims
+    from flip_rl.planners.factory import WorldShapes
+
+    spec = DataSpec.from_store(store)
+    dims = PolicyDims.from_spec(spec, action_horizon=8)
+    back = DataSpec.from_policy_dims(dims)
+    assert back == dataclasses.replace(spec, view_names=())
+    assert PolicyDims.from_spec(back, action_horizon=8) == dims
+    assert WorldShapes.from_spec(back) == WorldShapes.from_spec(spec)
+    with pytest.raises(InputError, match=r"policy x: num_points=15; expected a square"):
+        DataSpec.from_policy_dims(dataclasses.replace(dims, num_points=15), "policy x")
+    with pytest.raises(InputError, match=r"policy dims: image_size=0"):
+        DataSpec.from_policy_dims(dataclasses.replace(dims, image_size=0))
+    with pytest.raises(InputError, match=r"policy dims: dict has no 'history'"):
+        DataSpec.from_policy_dims({})
