@@ -24,9 +24,13 @@ from flip_rl.objectives.policy import PolicyDiffusionLoss
 from flip_rl.testing.samples import make_synthetic_sample
 
 SETTINGS = {
-    "patch 2x2 tokens (before)": dict(image_encoder="patch", global_condition=False),
-    "keypoints + global condition": dict(image_encoder="keypoints", global_condition=True),
-    "patch 2x2 tokens, U-Net denoiser": dict(image_encoder="patch", denoiser="unet"),
+    "patch 2x2, transformer (before)": dict(
+        image_encoder="patch", global_condition=False, denoiser="transformer"
+    ),
+    "keypoints + global condition": dict(
+        image_encoder="keypoints", global_condition=True, denoiser="transformer"
+    ),
+    "patch 2x2, U-Net (default)": dict(image_encoder="patch", denoiser="unet"),
 }
 
 

@@ -336,9 +336,10 @@ class PolicyConfig:
     n_action_steps: int = _eval(8)  # actions executed before replanning
     hidden: int = 96  # width of every token
     heads: int = 4
-    # transformer (AdaLN-Zero blocks cross-attending to the context) | unet (Diffusion Policy's 1-D
-    # convolutional U-Net over the chunk, FiLM-conditioned on the flattened observation tokens)
-    denoiser: str = "transformer"
+    # unet (Diffusion Policy's 1-D convolutional U-Net over the chunk, FiLM-conditioned on the flattened
+    # observation tokens; benchmarks/results/policy_task5.md) | transformer (AdaLN-Zero blocks cross-attending
+    # to the context)
+    denoiser: str = "unet"
     depth: int = 3  # transformer: AdaLN-Zero denoiser blocks over the action chunk
     unet_channels: list[int] = field(default_factory=lambda: [64, 128, 256])  # unet: width of each level
     unet_cond: int = 256  # unet: width of the FiLM condition vector
@@ -603,6 +604,8 @@ PRESETS: dict[str, dict[str, Any]] = {
             "mlp_ratio": 4.0,
             "image_patch": 8,
             "image_tokens": 4,
+            "unet_channels": [256, 512, 1024],  # Diffusion Policy's U-Net widths (Chi et al.)
+            "unet_cond": 512,
             "video_stride": 1,
             "random_shift": 8,
             "train_timesteps": 100,

@@ -90,7 +90,7 @@ def test_output_depends_on_the_plan_only_when_conditioned(variant, key, denoiser
 
 
 def test_gradients_reach_every_condition_encoder():
-    policy, td = _policy("fv", random_shift=2)
+    policy, td = _policy("fv", denoiser="transformer", random_shift=2)
     loss = PolicyDiffusionLoss(policy)
     opt = torch.optim.Adam(policy.parameters(), lr=1e-2)
     for _ in range(3):  # AdaLN-Zero / zero-gated cross-attention start as identity: take a few steps first
