@@ -516,8 +516,9 @@ PRESETS: dict[str, dict[str, Any]] = {
     "tiny": {},
     # The largest settings measured to fit about an hour of a 2-core CPU when data, world model, three
     # policies and their closed-loop evaluation run in two lanes (benchmarks/closed_loop_large.py): 16 demos
-    # per task, 3-20x the tiny training steps (the policy trains at ~14 steps/s here, the world model at 2-6),
-    # EMA 0.995-0.999 (horizons of 200-1000 steps), 4 closed-loop episodes per task
+    # per task, 3-20x the tiny training steps (the world model trains at 2-6 steps/s here; the policy at ~14
+    # with the transformer denoiser that was measured so, ~5 with today's U-Net, so its three policies now
+    # take ~80 min of one lane), EMA 0.995-0.999 (horizons of 200-1000 steps), 4 closed-loop episodes per task
     "cpu_hour": {
         "run_dir": "runs/cpu_hour",
         "collect": {"episodes_per_task": 16},
@@ -525,7 +526,8 @@ PRESETS: dict[str, dict[str, Any]] = {
         "action": {"train": {"steps": 3000, "ema_decay": 0.995}},
         "dynamics": {"train": {"steps": 2000, "ema_decay": 0.995}},
         "value": {"train": {"steps": 1000, "ema_decay": 0.995}},
-        "policy": {"train": {"steps": 8000, "ema_decay": 0.999}},
+        # the policy setting measured on task 5 (8,000 steps at EMA 0.99: benchmarks/results/policy_task5.md)
+        "policy": {"train": {"steps": 8000, "ema_decay": 0.99}},
         "eval": {"episodes_per_task": 4},
     },
     # FLIP on LIBERO-10 for a GPU. Sources of each setting: "paper" = the FLIP paper (ICLR 2025; its model
