@@ -33,6 +33,7 @@ from flip_rl.config import load_config
 from flip_rl.data.schema import FLOW_POINTS
 from flip_rl.io import write_text_atomic
 from flip_rl.metrics.flow import flow_metrics
+from flip_rl.testing.benchmark_args import check_work_dir, resolve_store
 from flip_rl.trainers.action import (
     evaluate_module,
     load_action_module,
@@ -42,25 +43,6 @@ from flip_rl.trainers.action import (
 )
 
 VARIANTS = ("cvae", "abs", "noaux", "diffusion")
-
-
-def resolve_store(p: argparse.ArgumentParser, path: str) -> Path:
-    """``--store``: a clip store, or a recipe run directory holding one in ``store/``."""
-    for candidate in (Path(path), Path(path) / "store"):
-        if (candidate / "store.json").exists():
-            return candidate
-    p.error(
-        f"--store {path}: neither a clip store (no store.json) nor a recipe run directory with store/; "
-        "make one with `python recipes/flip_libero.py run_dir=RUN stages=[collect,annotate]`"
-    )
-
-
-def check_work_dir(p: argparse.ArgumentParser, path: str) -> Path:
-    """``--run-dir``: this benchmark's own folder, never a recipe run directory or a store."""
-    work = Path(path)
-    if (work / "stages").is_dir() or (work / "config.json").exists() or (work / "store.json").exists():
-        p.error(f"--run-dir {path}: a recipe run directory or a store; name a folder of this benchmark's own")
-    return work
 
 
 def static_baseline(batches: list, threshold_px: float) -> dict[str, float]:

@@ -30,27 +30,9 @@ from pathlib import Path
 import torch
 
 from flip_rl.config import load_config
+from flip_rl.testing.benchmark_args import check_work_dir, resolve_store
 from flip_rl.trainers import autoencoder as ae_trainer
 from flip_rl.trainers import dynamics as dyn_trainer
-
-
-def resolve_store(p: argparse.ArgumentParser, path: str) -> Path:
-    """``--store``: a clip store, or a recipe run directory holding one in ``store/``."""
-    for candidate in (Path(path), Path(path) / "store"):
-        if (candidate / "store.json").exists():
-            return candidate
-    p.error(
-        f"--store {path}: neither a clip store (no store.json) nor a recipe run directory with store/; "
-        "make one with `python recipes/flip_libero.py run_dir=RUN stages=[collect,annotate]`"
-    )
-
-
-def check_work_dir(p: argparse.ArgumentParser, path: str) -> Path:
-    """``--run-dir``: this benchmark's own folder (emptied on each run), never a recipe run directory or a store."""
-    work = Path(path)
-    if (work / "stages").is_dir() or (work / "config.json").exists() or (work / "store.json").exists():
-        p.error(f"--run-dir {path}: a recipe run directory or a store; name a folder of this benchmark's own")
-    return work
 
 
 def fmt(x: float, nd: int = 2) -> str:

@@ -32,29 +32,11 @@ import torch
 
 from flip_rl.config import load_config
 from flip_rl.data.value_samples import view_pixels
+from flip_rl.testing.benchmark_args import check_work_dir, resolve_store
 from flip_rl.trainers.value import curve_episodes, load_value_module, open_store, train, value_metrics
 from flip_rl.viz.values import plot_value_curves
 
 RESULTS = Path(__file__).resolve().parent / "results"
-
-
-def resolve_store(p: argparse.ArgumentParser, path: str) -> Path:
-    """``--store``: a clip store, or a recipe run directory holding one in ``store/``."""
-    for candidate in (Path(path), Path(path) / "store"):
-        if (candidate / "store.json").exists():
-            return candidate
-    p.error(
-        f"--store {path}: neither a clip store (no store.json) nor a recipe run directory with store/; "
-        "make one with `python recipes/flip_libero.py run_dir=RUN stages=[collect,annotate]`"
-    )
-
-
-def check_work_dir(p: argparse.ArgumentParser, path: str) -> Path:
-    """``--run-dir``: this benchmark's own folder, never a recipe run directory or a store."""
-    work = Path(path)
-    if (work / "stages").is_dir() or (work / "config.json").exists() or (work / "store.json").exists():
-        p.error(f"--run-dir {path}: a recipe run directory or a store; name a folder of this benchmark's own")
-    return work
 
 
 class WithFailures:
