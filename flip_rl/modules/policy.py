@@ -261,7 +261,9 @@ class ImageEncoder(nn.Module):
 class PolicyNetwork(nn.Module):
     """The learned parts: condition encoder (images, proprio, language, plan) and the action denoiser.
 
-    ``encode(...)`` → (context B×M×D, global condition B×D); ``denoise(x, t, context, cond)`` → B×Ta×A.
+    ``encode(...)`` → (context B×M×D, global condition: B×D for the transformer, B×(2 + n_obs)·D for the
+    U-Net, the language, observation and mean context tokens side by side); ``denoise(x, t, context, cond)``
+    → B×Ta×A.
     """
 
     def __init__(self, cfg: PolicyConfig, dims: PolicyDims):
@@ -324,7 +326,12 @@ class PolicyNetwork(nn.Module):
             self.unet = ConditionalUnet1D(
                 dims.action_dim, dims.action_horizon, cfg.unet_cond, list(cfg.unet_channels)
             )
-            return
+        else:
+            self._build_transformer_denoiser(n_obs)
+
+    def _build_transformer_denoiser(self, n_obs: int) -> None:
+        """AdaLN-Zero blocks over the action tokens, cross-attending to the context."""
+        cfg, dims, d = self.cfg, self.dims, self.cfg.hidden
         self.lang_mlp = nn.Sequential(nn.Linear(d, d), nn.SiLU(), nn.Linear(d, d))
         if cfg.global_condition:
             # Diffusion Policy's global FiLM condition: every observation token of the history, flattened
