@@ -112,7 +112,11 @@ def checkpoint_dir(path: str | Path, what: str = "checkpoint") -> Path:
     return path
 
 
-PROVENANCE_KEYS = ("tasks",)  # top-level config keys that say where a checkpoint came from, not what it is
+# a policy checkpoint's record of the init states its training demos started from, per task:
+# {"libero_10/5": [0, 1, ...]} (flip_rl/evaluation/train_states.py refuses to evaluate there)
+TRAIN_INIT_STATES = "train_init_states"
+# top-level config keys that say where a checkpoint came from, not what it is
+PROVENANCE_KEYS = ("tasks", TRAIN_INIT_STATES)
 
 
 def config_mismatches(

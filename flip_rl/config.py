@@ -383,6 +383,9 @@ class PolicyConfig:
     # CPU threads while acting (0: torch's default); 1 keeps OpenMP from oversubscribing the cores the
     # simulator runs on (figures in docs/design.md)
     acting_threads: int = _eval(1)
+    # the actions of only the first N training episodes of each task (by episode id) train the policy, the
+    # others are not sampled (the world model still trains on all of them); 0 = all
+    labelled_episodes_per_task: int = _run(0)
     # EMA 0.99: with 0.999 a 400-step run's average would still weigh its random init by 0.999^400 ≈ 0.67
     train: TrainConfig = _train(steps=400, batch_size=16, lr=3e-4, ema_decay=0.99)
 
@@ -485,6 +488,10 @@ class EvalConfig:
     # world model) or "oracle" (the scripted expert's continuation in a shadow simulator, exact tracks and
     # frames: flip_rl.planners.oracle; needs workers = 1)
     planner: str = "world_model"
+    # True lets the closed loop start from init states the training demos were collected from (refused
+    # otherwise: flip_rl/evaluation/train_states.py); for diagnostics only, such as dp on its own training
+    # states ("train-state dp")
+    allow_train_states: bool = False
 
 
 @dataclass
@@ -540,7 +547,9 @@ PRESETS: dict[str, dict[str, Any]] = {
         "threads": 0,
         # official: 128 px, all ten LIBERO-10 tasks
         "env": {"image_size": 128, "tasks": list(range(10))},
-        "collect": {"episodes_per_task": 50},  # LIBERO-10 ships 50 demos per task (the official data)
+        # LIBERO-10 ships 50 demos per task (the official data), recorded from placements of LIBERO's own
+        # sampler, not its 50 fixed init states (which evaluation uses): random placements, as LIBERO's
+        "collect": {"episodes_per_task": 50, "placements": "random"},
         # official: 529 = 23 × 23 query points, 16-frame tracks (flow horizon L)
         "annotate": {"grid": 23, "horizon": 16},
         # official: the action module's 16-frame history (its dynamics module reads the last 4 frames only)
@@ -612,6 +621,9 @@ PRESETS: dict[str, dict[str, Any]] = {
             "random_shift": 8,
             "train_timesteps": 100,
             "inference_steps": 16,  # DDIM steps vs action MSE: benchmarks/results/policy.md
+            # paper: the world model trains on all demos as action-free videos, the policy on the actions
+            # of 10 demos per task
+            "labelled_episodes_per_task": 10,
             "train": {
                 "steps": 100000,
                 "batch_size": 64,
@@ -629,7 +641,8 @@ PRESETS: dict[str, dict[str, Any]] = {
             "amp_dtype": "bf16",
             "max_plan_steps": 30,
         },
-        # ours: 50 episodes per task on LIBERO's own init states, the env's step limit
+        # ours: 50 episodes per task on LIBERO's own 50 fixed init states (0-49, which no demo starts from:
+        # collect.placements=random), the env's step limit
         "eval": {"episodes_per_task": 50, "init_state_offset": 0, "max_episode_steps": 0},
     },
 }

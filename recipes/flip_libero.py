@@ -290,8 +290,12 @@ MODULES = ("autoencoder", "action", "dynamics", "value", "policy")
 
 def check_inputs(run: Run) -> None:
     """Refuse, before any long work starts, what a later stage would trip over: a named file or folder that
-    does not exist, a store of another shape than the config's, a module checkpoint of another config."""
+    does not exist, a store of another shape than the config's, a module checkpoint of another config, an
+    evaluation from the init states the demos are collected from."""
+    from flip_rl.evaluation.train_states import check_train_eval_states
+
     cfg = run.cfg
+    check_train_eval_states(cfg)
     paths = {
         "dynamics.autoencoder_ckpt": cfg.dynamics.autoencoder_ckpt,
         "autoencoder.pretrained_path": cfg.autoencoder.pretrained_path,

@@ -197,6 +197,8 @@ def _annotate_hdf5(
                     task_name=meta.get("task_name"),
                     suite=meta.get("suite"),
                     task_id=meta.get("task_id"),
+                    # the LIBERO init state (or random placement id) the demo started from, where recorded
+                    init_state_id=None if meta.get("init_state_id") is None else int(meta["init_state_id"]),
                 )
                 report.seconds += time.perf_counter() - start
                 report.added += 1

@@ -61,6 +61,7 @@ from flip_rl.data.spec import DataSpec
 from flip_rl.envs import libero_tasks
 from flip_rl.envs.libero import make_libero_env
 from flip_rl.errors import InputError
+from flip_rl.evaluation.train_states import check_policy_train_states
 from flip_rl.io import exclusive_lock, write_text_atomic
 from flip_rl.planners.beam_search import BeamSearchPlanner
 from flip_rl.planners.factory import WorldShapes, load_world_model, make_world_model_env
@@ -714,6 +715,7 @@ def evaluate_closed_loop(
     workers = check_workers(cfg.eval.workers)
     check_init_states(suite, tasks, episodes, offset, num_init_states or _libero_init_state_count(suite))
     check_policy_tasks(policy_ckpt, suite, tasks)
+    check_policy_train_states(cfg, policy_ckpt, suite, tasks, episodes)
     out = Path(out_dir) if out_dir is not None else None
     video_dir = out / "videos" if (out is not None and cfg.eval.video) else None
     if agent is None:

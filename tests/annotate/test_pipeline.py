@@ -46,7 +46,7 @@ def _write_demos(path, n: int = 3, size: int = 32) -> None:
             },
             batch_size=[t],
         )
-        eps.append(episode_from_rows(rows, views=VIEWS))
+        eps.append(episode_from_rows(rows, views=VIEWS, attrs={"init_state_id": 20 + i}))
     header = libero_header(
         bddl_file=BDDL,
         language=LANG,
@@ -72,6 +72,8 @@ def test_hdf5_to_store_with_opencv_and_resume(tmp_path) -> None:
     dv = (ep[S.FLOW_POINTS][:-3, 0, 2, :, 1] - ep[S.FLOW_POINTS][:-3, 0, 0, :, 1]).median()
     assert abs(float(dv) + 2.0) < 0.3
     assert ep[S.ACTION_MASK].all() and store.episodes[1]["demo"] == "demo_1"
+    # the init state each demo started from, as collection records it in the HDF5 attrs
+    assert [e["init_state_id"] for e in store.episodes] == [20, 21, 22]
     again = annotate_hdf5([tmp_path / "demos"], tmp_path / "store", cfg, DATA, progress=False)
     assert again.added == 0 and again.skipped == 3 and len(ClipStore.open(tmp_path / "store")) == 27
     # a rerun at another size is refused rather than mixing shapes

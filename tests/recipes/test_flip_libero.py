@@ -213,6 +213,8 @@ def test_recipe_bad_input_is_one_clear_line(tmp_path, capsys):
         f"dynamics.autoencoder_ckpt={tmp_path / 'nope'}": "dynamics.autoencoder_ckpt",
         "env.image_size=sixty": "env.image_size",
         "collect.episodes_per_task": "not of the form key=value",
+        # tiny collects from fixed init states 0-5: evaluating from 0 would test on training states
+        "eval.init_state_offset=0": "use collect.placements=random or eval.init_state_offset>=6",
     }
     recipe = _load_recipe()
     run_dir = tmp_path / "run"
