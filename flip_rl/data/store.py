@@ -45,7 +45,7 @@ import re
 import shutil
 import sys
 import zlib
-from collections.abc import Iterable, Iterator
+from collections.abc import Iterable, Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -332,7 +332,7 @@ class ClipStore:
         self._storage: LazyMemmapStorage | None = None
         self._committed_tasks = len(doc["tasks"])  # tasks in store.json (task_index adds in memory first)
         self._table: torch.Tensor | None = None
-        self._samplers: dict[str | None, PaddedClipSampler] = {}
+        self._samplers: dict[tuple[str | None, tuple[int, ...] | None], PaddedClipSampler] = {}
         self._encoder = None
         self._verified: set[int] = set()
 
@@ -1062,19 +1062,31 @@ class ClipStore:
 
     # -- sampling -----------------------------------------------------------------------------------
 
-    def sampler(self, split: str | None = "train") -> PaddedClipSampler:
-        """The clip sampler of ``split`` (over its episodes' frames, as store.json commits them)."""
-        if split not in self._samplers:
+    def sampler(
+        self, split: str | None = "train", episodes: Sequence[int] | None = None
+    ) -> PaddedClipSampler:
+        """The clip sampler of ``split`` (over its episodes' frames, as store.json commits them; over those of
+        ``episodes`` only, a subset of the split's, when given)."""
+        subset = None if episodes is None else tuple(sorted({int(e) for e in episodes}))
+        if (split, subset) not in self._samplers:
             episodes = self.episode_ids(split)
+            if subset is not None:
+                outside = sorted(set(subset) - set(episodes))
+                if outside or not subset:
+                    raise StoreError(
+                        f"store {self.path}: episodes {list(subset)} to sample are not all {split!r} episodes"
+                        f" (not: {outside})"
+                    )
+                episodes = list(subset)
             if split is not None and not episodes:
                 raise StoreError(f"store {self.path} has no {split!r} episodes")
             entries = [self._doc["episodes"][e] for e in episodes]
             first = torch.tensor([e["start"] for e in entries], dtype=torch.long)
             last = torch.tensor([e["start"] + e["length"] - 1 for e in entries], dtype=torch.long)
-            self._samplers[split] = PaddedClipSampler(
+            self._samplers[(split, subset)] = PaddedClipSampler(
                 history=self.history, future=self.future, episodes=episodes, bounds=(first, last)
             )
-        return self._samplers[split]
+        return self._samplers[(split, subset)]
 
     def sample(
         self,
@@ -1082,13 +1094,14 @@ class ClipStore:
         split: str | None = "train",
         generator: torch.Generator | None = None,
         verify: bool | None = None,
+        episodes: Sequence[int] | None = None,
     ) -> TensorDict:
         """``batch_size`` model samples (layout of flip_rl/data/schema.py), current frames drawn uniformly over
-        the split's frames. Besides the schema keys: ``episode``/``step`` of frame t and ``("history","valid")``
+        the split's frames (those of ``episodes``, a subset of the split's, when given). Besides the schema keys: ``episode``/``step`` of frame t and ``("history","valid")``
         (B×h, False where the history is padding before the first frame). ``verify`` (default: the store's)
         checks each episode the batch reads against its checksums, once per episode and store object."""
         storage = self.storage
-        sampler = self.sampler(split)
+        sampler = self.sampler(split, episodes)
         current, start, stop = sampler.sample_current(storage, int(batch_size), generator)
         if (self.verify_reads if verify is None else verify) and not self._verified.issuperset(
             sampler.episodes

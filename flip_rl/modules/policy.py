@@ -507,9 +507,11 @@ def make_schedulers(cfg: PolicyConfig) -> tuple[DDPMScheduler, DDIMScheduler]:
 
 
 # PolicyConfig fields that do not change the network: free to differ between training and use. Every
-# field whose lifetime (flip_rl.config) is not "net": train, loss (random_shift) and eval (inference_steps,
-# gripper_levels, timestep_spacing, ...).
-RUNTIME_FIELDS = ("train", *lifetime_fields(PolicyConfig, "loss"), *lifetime_fields(PolicyConfig, "eval"))
+# field whose lifetime (flip_rl.config) is not "net": train (train, labelled_episodes_per_task), loss
+# (random_shift) and eval (inference_steps, gripper_levels, timestep_spacing, ...).
+RUNTIME_FIELDS = tuple(
+    name for which in ("train", "loss", "eval") for name in lifetime_fields(PolicyConfig, which)
+)
 
 # network fields added after checkpoints were first written, with the value those checkpoints were built
 # with: an older checkpoint rebuilds the network it holds, whatever today's defaults are

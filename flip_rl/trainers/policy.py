@@ -6,7 +6,10 @@
 
 The plan conditions come from the store's ground-truth annotations (flow tracks, future frames).
 Actions are normalised with min/max statistics of the store's action-labelled training rows; the
-statistics live in the policy's buffers and so travel with every checkpoint (and its EMA copy).
+statistics live in the policy's buffers and so travel with every checkpoint (and its EMA copy). With
+``policy.labelled_episodes_per_task = N`` only the first N action-labelled training episodes of each task
+(by episode id) are sampled and fit the normalisers (:func:`labelled_episodes`); the others never reach
+the policy.
 """
 
 from __future__ import annotations
@@ -14,6 +17,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -21,7 +25,7 @@ import torch
 from tensordict import TensorDictBase
 from tqdm.auto import tqdm
 
-from flip_rl.checkpoint import checkpoint_dir
+from flip_rl.checkpoint import TRAIN_INIT_STATES, checkpoint_dir
 from flip_rl.config import FlipConfig
 from flip_rl.data.schema import ACTION, ACTION_MASK, PROPRIO
 from flip_rl.data.spec import DataSpec
@@ -38,12 +42,16 @@ from flip_rl.trainers.trainer import Trainer
 
 
 def row_stats(
-    store: Any, key: Any, split: str = "train", labelled_only: bool = False
+    store: Any,
+    key: Any,
+    split: str = "train",
+    labelled_only: bool = False,
+    episodes: Sequence[int] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor] | None:
-    """Per-dimension min and max of ``key`` over the rows of ``split``'s episodes (only the action-labelled
-    rows with ``labelled_only``); None when no row has it."""
+    """Per-dimension min and max of ``key`` over the rows of ``split``'s episodes (of ``episodes`` only when
+    given; only the action-labelled rows with ``labelled_only``); None when no row has it."""
     low = high = None
-    ids = list(store.episode_ids(split))
+    ids = list(store.episode_ids(split) if episodes is None else episodes)
     for eid in tqdm(ids, desc=f"{key} stats", disable=len(ids) < 50):
         rows = store.episode(eid)
         if key not in rows.keys(True):
@@ -61,28 +69,75 @@ def row_stats(
     return None if low is None else (low, high)
 
 
-def action_stats(store: Any, split: str = "train") -> tuple[torch.Tensor, torch.Tensor]:
-    """Per-dimension min and max (A each) of the action-labelled rows of ``split``'s episodes."""
-    stats = row_stats(store, ACTION, split, labelled_only=True)
+def action_stats(
+    store: Any, split: str = "train", episodes: Sequence[int] | None = None
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per-dimension min and max (A each) of the action-labelled rows of ``split``'s episodes (of
+    ``episodes`` only, when given)."""
+    stats = row_stats(store, ACTION, split, labelled_only=True, episodes=episodes)
     if stats is None:
         raise InputError(f"clip store: no action-labelled rows in split {split!r}; the policy needs actions")
     return stats
 
 
-def set_normalizer_stats(policy: PlanConditionedDiffusionPolicy, store: Any, split: str = "train") -> None:
-    """Fit the action normaliser (and the proprio normaliser, when the network has one) to ``split``."""
-    policy.normalizer.set_stats(*action_stats(store, split))
+def set_normalizer_stats(
+    policy: PlanConditionedDiffusionPolicy,
+    store: Any,
+    split: str = "train",
+    episodes: Sequence[int] | None = None,
+) -> None:
+    """Fit the action normaliser (and the proprio normaliser, when the network has one) to ``split`` (to
+    its ``episodes`` only, when given)."""
+    policy.normalizer.set_stats(*action_stats(store, split, episodes))
     norm = policy.network.proprio_normalizer
     if norm is not None:
-        stats = row_stats(store, PROPRIO, split)
+        stats = row_stats(store, PROPRIO, split, episodes=episodes)
         if stats is None:
             raise InputError(f"clip store: no {PROPRIO} rows in split {split!r} for policy.normalize_proprio")
         norm.set_stats(*stats)
 
 
+def _task_key(entry: dict[str, Any]) -> str:
+    """``"libero_10/5"`` for a store episode entry of a known LIBERO task, else ``"task <task_index>"``."""
+    if entry.get("suite") is not None and entry.get("task_id") is not None:
+        return f"{entry['suite']}/{entry['task_id']}"
+    return f"task {entry['task_index']}"
+
+
+def labelled_episodes(store: Any, per_task: int, split: str = "train") -> dict[str, list[int]] | None:
+    """The ``split`` episode ids whose actions train the policy, per task: the first ``per_task``
+    action-labelled ones of each task by id (all of them at 0). None for a store that does not describe its
+    episodes (``store.episodes``), at 0: all its rows then. More than a task has is an :class:`InputError`."""
+    if isinstance(per_task, bool) or not isinstance(per_task, int) or per_task < 0:
+        raise InputError(f"policy.labelled_episodes_per_task={per_task!r}; expected an int >= 0 (0: all)")
+    entries = getattr(store, "episodes", None)
+    if entries is None:
+        if per_task:
+            raise InputError(
+                f"policy.labelled_episodes_per_task={per_task}: the store does not describe its episodes' "
+                "tasks (no store.episodes); use a clip store, or 0 for all episodes"
+            )
+        return None
+    by_task: dict[str, list[int]] = {}
+    for eid in store.episode_ids(split):
+        if entries[eid].get("has_action", True):
+            by_task.setdefault(_task_key(entries[eid]), []).append(int(eid))
+    if per_task:
+        for task, ids in by_task.items():
+            if len(ids) < per_task:
+                raise InputError(
+                    f"policy.labelled_episodes_per_task={per_task}: {task} has {len(ids)} action-labelled "
+                    f"{split!r} episode(s); expected at most {len(ids)} (or 0 for all)"
+                )
+    return {
+        task: sorted(ids)[:per_task] if per_task else sorted(ids) for task, ids in sorted(by_task.items())
+    }
+
+
 def architecture(policy: PlanConditionedDiffusionPolicy, store: Any = None) -> dict[str, Any]:
-    """The checkpointed description: network config (without runtime fields), data dims, and the store's
-    language encoder (the acting agent must embed instructions the same way)."""
+    """The checkpointed description: network config (without runtime fields), data dims, the store's
+    language encoder (the acting agent must embed instructions the same way), and where the store knows
+    them, the tasks trained on and the init states their training demos started from."""
     desc = policy.describe()
     desc["policy"] = {k: v for k, v in desc["policy"].items() if k not in RUNTIME_FIELDS}
     meta = getattr(store, "meta", None)
@@ -98,6 +153,14 @@ def architecture(policy: PlanConditionedDiffusionPolicy, store: Any = None) -> d
     }
     if tasks:
         desc["tasks"] = sorted(tasks)
+    # the init state (or placement id) of each training demo, per LIBERO task: an eval there is refused
+    states: dict[str, list[int]] = {}
+    for e in episodes:
+        if e.get("split") == "train" and not e.get("dropped") and e.get("init_state_id") is not None:
+            if e.get("suite") is not None and e.get("task_id") is not None:
+                states.setdefault(_task_key(e), []).append(int(e["init_state_id"]))
+    if states:
+        desc[TRAIN_INIT_STATES] = {task: sorted(ids) for task, ids in sorted(states.items())}
     return desc
 
 
@@ -173,7 +236,11 @@ def train(cfg: FlipConfig, store: Any, run_dir: str, progress: bool = True) -> d
     spec = DataSpec.from_store(store, history=getattr(store, "history", cfg.data.history))
     dims = PolicyDims.from_spec(spec, ta)
     policy = PlanConditionedDiffusionPolicy(cfg.policy, dims)
-    set_normalizer_stats(policy, store, "train")
+    labelled = labelled_episodes(store, cfg.policy.labelled_episodes_per_task)
+    ids = None if labelled is None else sorted(i for task_ids in labelled.values() for i in task_ids)
+    if ids is not None and ids == sorted(store.episode_ids("train")):
+        ids = None  # every training episode: the split's own sampler
+    set_normalizer_stats(policy, store, "train", ids)
     low, high = policy.normalizer.low, policy.normalizer.high
     loss = PolicyDiffusionLoss(policy)
     generators: dict[int, torch.Generator] = {}
@@ -181,7 +248,9 @@ def train(cfg: FlipConfig, store: Any, run_dir: str, progress: bool = True) -> d
     def sample_batch(batch_size: int, rank: int = 0) -> TensorDictBase:
         if rank not in generators:
             generators[rank] = torch.Generator().manual_seed(cfg.seed * 1000 + rank + 1)
-        return store.sample(batch_size, split="train", generator=generators[rank])
+        if ids is None:
+            return store.sample(batch_size, split="train", generator=generators[rank])
+        return store.sample(batch_size, split="train", generator=generators[rank], episodes=ids)
 
     val = _val_batches(cfg, store, cfg.policy.eval_batches, tc.batch_size)
 
@@ -204,6 +273,8 @@ def train(cfg: FlipConfig, store: Any, run_dir: str, progress: bool = True) -> d
     summary = trainer.train()
     summary["action_low"] = low.tolist()
     summary["action_high"] = high.tolist()
+    # the episodes whose actions trained the policy, per task (None: a store that does not describe them)
+    summary["labelled_episodes"] = None if labelled is None else {t: len(v) for t, v in labelled.items()}
     summary["ckpt"] = str(Path(run_dir) / "ckpt")
     return summary
 
