@@ -606,7 +606,7 @@ PRESETS: dict[str, dict[str, Any]] = {
             "nce_temperature": 1.0,
             "train": {"steps": 50000, "batch_size": 128, "lr": 1e-4, "ema_decay": 0.999, "device": "cuda"},
         },
-        # ours, all of it (the official code has no low-level policy)
+        # ours, all of it but labelled_episodes_per_task (the official code has no low-level policy)
         "policy": {
             "hidden": 256,
             "heads": 4,

@@ -9,6 +9,8 @@ def test_presets_and_overrides():
     paper = load_config("paper")
     assert paper.env.image_size == 128 and paper.annotate.grid == 23 and paper.annotate.horizon == 16
     assert paper.data.history == 16
+    assert paper.collect.placements == "random" and paper.policy.labelled_episodes_per_task == 10
+    assert tiny.policy.labelled_episodes_per_task == 0 and not tiny.eval.allow_train_states
     cfg = load_config("tiny", ["env.tasks=[0,5]", "action.train.steps=7"])
     assert cfg.env.tasks == [0, 5] and cfg.action.train.steps == 7
     assert set(PRESETS) >= {"tiny", "paper", "cpu_hour"}

@@ -76,7 +76,9 @@ def test_a_checkpoints_training_init_states_refuse_an_eval_there(tmp_path):
     assert "libero_10/5" in msg and "init states 3-7" in msg and "evaluation's 0-9" in msg
     # the same through the closed loop, before any agent is built
     with pytest.raises(InputError, match="libero_10/5 that start from init states 3-7"):
-        evaluate_closed_loop(cfg, policy, suite="libero_10", tasks=[5], episodes=10, num_init_states=lambda t: 50)
+        evaluate_closed_loop(
+            cfg, policy, suite="libero_10", tasks=[5], episodes=10, num_init_states=lambda t: 50
+        )
     check_policy_train_states(cfg, policy, "libero_10", [5], episodes=3)  # 0-2: none of them
     check_policy_train_states(load_config("tiny", ["eval.init_state_offset=8"]), policy, "libero_10", [5], 10)
     allow = load_config("tiny", ["eval.init_state_offset=0", "eval.allow_train_states=true"])
