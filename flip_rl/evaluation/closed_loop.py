@@ -14,6 +14,8 @@ Workers. With ``eval.workers = N > 1`` a task's episodes run in N LIBERO envs at
 process (TorchRL ``ParallelEnv``), and the agent is called once per step on the N stacked observations
 (:func:`run_task_parallel`). A worker whose episode ends starts the next init state not yet handed out
 (``reset(init_state_id=k)``), so episode k still starts at init state ``init_state_offset + k``.
+``init_state_ids`` (per task, e.g. the init states of a policy's training demos) replaces the range from
+the offset by an explicit list of init states: LIBERO's fixed ones or random placements.
 
 Seeding. Episode ``(task, init state i)`` has the seed offset ``1000·task + i``. With one worker, torch's
 global RNG is seeded ``cfg.seed + offset`` and the planner's seed sequence restarted at
@@ -39,7 +41,7 @@ import json
 import math
 import os
 import time
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -59,7 +61,7 @@ from flip_rl.data.language import make_language_encoder
 from flip_rl.data.schema import ACTION, FIXTURE_POSE, PIXELS, SIM_STATE
 from flip_rl.data.spec import DataSpec
 from flip_rl.envs import libero_tasks
-from flip_rl.envs.libero import make_libero_env
+from flip_rl.envs.libero import RANDOM_PLACEMENT_BASE, make_libero_env
 from flip_rl.errors import InputError
 from flip_rl.io import exclusive_lock, write_text_atomic
 from flip_rl.planners.beam_search import BeamSearchPlanner
@@ -507,10 +509,16 @@ def summarize(per_task: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
 PLANNER_SPEED_FIELDS = ("lazy_decode", "compile", "max_plan_steps", "video_fps")
 
 
-def eval_setting(cfg: FlipConfig, agent: ActingAgent, suite: str, tasks: Sequence[int]) -> dict[str, Any]:
+def eval_setting(
+    cfg: FlipConfig,
+    agent: ActingAgent,
+    suite: str,
+    tasks: Sequence[int],
+    init_state_ids: Mapping[int, Sequence[int]] | None = None,
+) -> dict[str, Any]:
     """What the episodes' outcomes depend on (the episode log's header, checked on resume): the policy's
-    weights and acting settings, the planner's settings and weights, the tasks, init-state offset, step
-    limit and env settings."""
+    weights and acting settings, the planner's settings and weights, the tasks, init-state offset (or the
+    explicit ``init_state_ids`` per task, then recorded in its place), step limit and env settings."""
     setting: dict[str, Any] = {
         "suite": suite,
         "tasks": [int(t) for t in tasks],
@@ -528,6 +536,9 @@ def eval_setting(cfg: FlipConfig, agent: ActingAgent, suite: str, tasks: Sequenc
         "seed": int(cfg.seed),
         "planner": None,
     }
+    if init_state_ids is not None:
+        setting["init_state_offset"] = None
+        setting["init_state_ids"] = {str(t): [int(i) for i in init_state_ids.get(int(t), ())] for t in tasks}
     planner = agent.planner
     if planner is not None:
         pcfg = getattr(planner, "config", None)
@@ -554,6 +565,35 @@ def check_init_states(
                 f"{offset + episodes - 1}, but {suite}/{task_id} has {n} (0-{n - 1}): ask for at most "
                 f"{max(n - offset, 0)} episodes per task, or a lower eval.init_state_offset"
             )
+
+
+def check_init_state_ids(
+    suite: str,
+    tasks: Sequence[int],
+    episodes: int,
+    init_state_ids: Mapping[int, Sequence[int]],
+    num_init_states: Callable[[int], int],
+) -> dict[int, list[int]]:
+    """The first ``episodes`` distinct init states of each task's ``init_state_ids`` (LIBERO's fixed ids
+    0 .. n-1, or random placements from ``RANDOM_PLACEMENT_BASE`` on); an :class:`InputError` for a task with
+    fewer, or an id that is neither."""
+    out = {}
+    for task_id in tasks:
+        ids = list(dict.fromkeys(int(i) for i in init_state_ids.get(int(task_id), ())))
+        n = int(num_init_states(task_id))
+        bad = [i for i in ids if not (0 <= i < n or i >= RANDOM_PLACEMENT_BASE)]
+        if bad:
+            raise InputError(
+                f"{suite}/{task_id}: init state ids {bad} are neither fixed ids 0-{n - 1} nor random "
+                f"placements (ids >= {RANDOM_PLACEMENT_BASE})"
+            )
+        if episodes > len(ids):
+            raise InputError(
+                f"{episodes} episodes per task, but {suite}/{task_id} has {len(ids)} init states given: ask "
+                f"for at most {len(ids)} episodes per task"
+            )
+        out[int(task_id)] = ids[:episodes]
+    return out
 
 
 def check_policy_tasks(policy_ckpt: str | Path, suite: str, tasks: Sequence[int]) -> None:
@@ -608,14 +648,14 @@ def _run_tasks(
     agent: ActingAgent,
     suite: str,
     tasks: Sequence[int],
-    wanted: list[int],
+    wanted: Mapping[int, list[int]],
     video_dir: Path | None,
     done: list[dict[str, Any]],
     make_env: Callable[[int, list[int]], Any],
     record: Callable[[dict[str, Any]], None] | None,
     workers: int = 1,
 ) -> dict[str, list[dict[str, Any]]]:
-    """Per task, the episodes of the ``wanted`` init states: those in ``done`` (an earlier run's), then
+    """Per task, the episodes of its ``wanted`` init states: those in ``done`` (an earlier run's), then
     the rest run here (one env per task, closed after; ``workers`` > 1: that many env processes, with
     ``make_env`` picklable), each passed to ``record`` as it ends."""
     per_task: dict[str, list[dict[str, Any]]] = {}
@@ -623,9 +663,9 @@ def _run_tasks(
         key = f"{suite}/{task_id}"
         have: dict[int, dict[str, Any]] = {}
         for r in done:
-            if r.get("task") == key and r.get("init_state") in wanted:
+            if r.get("task") == key and r.get("init_state") in wanted[task_id]:
                 have.setdefault(int(r["init_state"]), r)
-        todo = [i for i in wanted if i not in have]
+        todo = [i for i in wanted[task_id] if i not in have]
         new: list[dict[str, Any]] = []
         if todo:
             if video_dir is not None:
@@ -694,9 +734,12 @@ def evaluate_closed_loop(
     restart: bool = False,
     make_env: Callable[[int, list[int]], Any] | None = None,
     num_init_states: Callable[[int], int] | None = None,
+    init_state_ids: Mapping[int, Sequence[int]] | None = None,
 ) -> dict[str, Any]:
     """Success of the agent on ``tasks`` of ``suite`` (defaults from ``cfg.env`` / ``cfg.eval``), one
-    episode per init state ``init_state_offset, ..., init_state_offset + episodes - 1`` of each task.
+    episode per init state ``init_state_offset, ..., init_state_offset + episodes - 1`` of each task, or
+    per init state of the first ``episodes`` of ``init_state_ids[task_id]`` (fixed ids or random
+    placements, :func:`check_init_state_ids`) when given.
 
     ``agent`` replaces the one built from ``policy_ckpt`` / ``world_model_dir`` (e.g. with another planner).
     With ``out_dir``: each finished episode goes to ``out_dir/episodes.jsonl`` at once, a rerun continues
@@ -712,7 +755,12 @@ def evaluate_closed_loop(
         raise InputError(f"episodes={episodes}; expected >= 1")
     offset = int(cfg.eval.init_state_offset)
     workers = check_workers(cfg.eval.workers)
-    check_init_states(suite, tasks, episodes, offset, num_init_states or _libero_init_state_count(suite))
+    count = num_init_states or _libero_init_state_count(suite)
+    if init_state_ids is None:
+        check_init_states(suite, tasks, episodes, offset, count)
+        wanted = {t: list(range(offset, offset + episodes)) for t in tasks}
+    else:
+        wanted = check_init_state_ids(suite, tasks, episodes, init_state_ids, count)
     check_policy_tasks(policy_ckpt, suite, tasks)
     out = Path(out_dir) if out_dir is not None else None
     video_dir = out / "videos" if (out is not None and cfg.eval.video) else None
@@ -722,7 +770,6 @@ def evaluate_closed_loop(
     if make_env is None:
         make_env = functools.partial(libero_agent_env, cfg, suite, agent.policy.dims.image_size, offset)
 
-    wanted = list(range(offset, offset + episodes))
     threads = torch.get_num_threads()
     if cfg.policy.acting_threads > 0 and str(cfg.device).startswith("cpu"):
         torch.set_num_threads(cfg.policy.acting_threads)
@@ -734,7 +781,7 @@ def evaluate_closed_loop(
             out.mkdir(parents=True, exist_ok=True)
             log = out / EPISODES_FILE
             with exclusive_lock(out / f".{EPISODES_FILE}.lock", "closed-loop evaluation", wait=False):
-                setting = eval_setting(cfg, agent, suite, tasks)
+                setting = eval_setting(cfg, agent, suite, tasks, init_state_ids)
                 info = {
                     "policy_ckpt": str(policy_ckpt),
                     "workers": workers,  # not a setting: outcomes do not depend on it
@@ -761,7 +808,12 @@ def evaluate_closed_loop(
         "suite": suite,
         "inference_steps": agent.policy.cfg.inference_steps,
         "n_action_steps": agent.n_action_steps,
-        "init_state_offset": offset,
+        "init_state_offset": offset if init_state_ids is None else None,
+        **(
+            {}
+            if init_state_ids is None
+            else {"init_state_ids": {f"{suite}/{t}": ids for t, ids in wanted.items()}}
+        ),
         "resumed": sum(id(r) in pooled for rs in per_task.values() for r in rs),
         **summarize(per_task),
         "per_episode": per_task,
