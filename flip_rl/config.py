@@ -488,6 +488,17 @@ class EvalConfig:
 
 
 @dataclass
+class LadderConfig:
+    """The acting ladder (flip_rl.evaluation.ladder): which rows, how many closed-loop episodes per task."""
+
+    # row names of flip_rl.evaluation.ladder_rows.LADDER_ROWS (evaluated in the ladder's order)
+    rows: list[str] = field(
+        default_factory=lambda: ["expert", "dp", "train_state_dp", "oracle_fv", "flip_fv", "flip_nv_fv"]
+    )
+    episodes_per_task: int = 20  # per row and task: a Wilson 95 % interval of about ±20 points at 50 %
+
+
+@dataclass
 class FlipConfig:
     """Every setting of a flip_rl run."""
 
@@ -509,6 +520,7 @@ class FlipConfig:
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     planner: PlannerConfig = field(default_factory=PlannerConfig)
     eval: EvalConfig = field(default_factory=EvalConfig)
+    ladder: LadderConfig = field(default_factory=LadderConfig)
 
 
 # Named presets: overrides of the dataclass defaults (which are ``tiny``).

@@ -114,7 +114,7 @@ def read_episode_log(path: str | Path) -> tuple[dict[str, Any] | None, list[dict
     return header, episodes
 
 
-def _append_line(path: Path, record: dict[str, Any]) -> None:
+def append_line(path: Path, record: dict[str, Any]) -> None:
     """Append one JSON line with a single write, then fsync (a kill leaves at most a partial last line)."""
     data = (json.dumps(record, default=str) + "\n").encode()
     fd = os.open(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o666)
@@ -164,7 +164,7 @@ def open_episode_log(
         path.parent.mkdir(parents=True, exist_ok=True)
         path.unlink(missing_ok=True)  # a header line cut short
         record = {"format": LOG_FORMAT, "version": LOG_VERSION, "setting": setting, "info": info or {}}
-        _append_line(path, record)
+        append_line(path, record)
         dir_fd = os.open(path.parent, os.O_RDONLY)
         try:
             os.fsync(dir_fd)  # the new file's directory entry survives a crash too
@@ -797,7 +797,7 @@ def evaluate_closed_loop(
                     video_dir,
                     done,
                     make_env,
-                    lambda r: _append_line(log, r),
+                    lambda r: append_line(log, r),
                     workers,
                 )
     finally:
