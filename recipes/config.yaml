@@ -5,3 +5,6 @@ preset: tiny
 # the stages to run, in order; finished stages are skipped on a rerun (delete run_dir/stages/<stage>.json to redo)
 stages: [collect, annotate, train_autoencoder, train_action, train_dynamics, train_value, train_policy,
   evaluate_modules, long_horizon, eval, report]
+# opt-in stages, run only when named: stages=[train_ladder_policies,ladder] trains one policy per variant the
+# ladder.rows need (run_dir/policy_<variant>) and evaluates the acting ladder (run_dir/ladder/ladder.md)
+optional_stages: [train_ladder_policies, ladder]

@@ -3,10 +3,14 @@
     python recipes/flip_libero.py                                   # tiny preset, CPU only
     python recipes/flip_libero.py preset=paper data.hdf5=/data/libero_10   # official LIBERO files, GPU
     python recipes/flip_libero.py stages=[train_action,eval] action.train.steps=100
+    python recipes/flip_libero.py run_dir=RUN stages=[train_ladder_policies,ladder] ladder.episodes_per_task=20
 
 Everything lands in ``run_dir`` (config.json, demos/, store/, one folder per module with ckpt/ and logs/,
 stages/<stage>.json, report.md). A rerun skips finished stages and resumes interrupted training from its
-last checkpoint. Overrides are ``key=value`` pairs of :mod:`flip_rl.config` (plus ``preset`` and ``stages``).
+last checkpoint. The acting ladder's stages (``train_ladder_policies``, ``ladder``; rows in ``ladder.rows``)
+run only when named in ``stages``: one policy per variant in policy_<variant>/, the rows in ladder/<row>/
+(resumed episode by episode), the table in ladder/ladder.md and ladder.json. Overrides are ``key=value``
+pairs of :mod:`flip_rl.config` (plus ``preset`` and ``stages``).
 """
 
 from __future__ import annotations
@@ -181,6 +185,39 @@ def stage_eval(run: Run) -> dict[str, Any]:
     return {"where": str(out), "made": made, **_plain(result)}
 
 
+def stage_train_ladder_policies(run: Run) -> dict[str, Any]:
+    """Train one policy per variant the ladder's rows need into ``policy_<variant>/`` (the run's policy config
+    but the variant; each resumes from its last checkpoint)."""
+    import copy
+
+    from flip_rl.evaluation.ladder_rows import ordered_rows, row_variants
+    from flip_rl.trainers import policy as policy_trainer
+
+    cfg = run.cfg
+    variants = row_variants(ordered_rows(list(cfg.ladder.rows)))
+    out: dict[str, Any] = {}
+    for variant in variants:
+        vcfg = copy.deepcopy(cfg)
+        vcfg.policy.variant = variant
+        result = policy_trainer.train(vcfg, str(run.store), str(run.module_dir(f"policy_{variant}")))
+        out[variant] = {
+            k: v for k, v in _plain(result).items() if k in ("steps", "first_loss", "last_loss", "ckpt")
+        }
+    made = f"ladder policies {', '.join(variants)}" if variants else "no ladder row acts with a policy"
+    return {"where": str(run.dir), "made": made, "policies": out}
+
+
+def stage_ladder(run: Run) -> dict[str, Any]:
+    """The acting ladder: each row of ``ladder.rows`` into ``ladder/<row>/``, the table in ``ladder/ladder.md``."""
+    from flip_rl.evaluation.ladder import run_ladder
+
+    result = run_ladder(run.cfg, run.dir)
+    rows = {r["name"]: f"{r['successes']}/{r['episodes']}" for r in result["rows"]}
+    made = "the acting ladder: " + ", ".join(f"{name} {k}" for name, k in rows.items())
+    where = run.dir / "ladder" / "ladder.md"
+    return {"where": str(where), "made": made, "successes": rows, "skipped": result["skipped"]}
+
+
 def stage_report(run: Run) -> dict[str, Any]:
     from flip_rl.viz.report import write_report
 
@@ -227,8 +264,12 @@ STAGES: dict[str, Callable[[Run], dict[str, Any]]] = {
     "long_horizon": stage_long_horizon,
     "eval": stage_eval,
     "report": stage_report,
+    "train_ladder_policies": stage_train_ladder_policies,
+    "ladder": stage_ladder,
 }
-ALL_STAGES = OmegaConf.load(RECIPE_CONFIG).stages
+ALL_STAGES = OmegaConf.load(RECIPE_CONFIG).stages  # the default run's
+OPTIONAL_STAGES = OmegaConf.load(RECIPE_CONFIG).optional_stages  # run only when named in stages=[...]
+KNOWN_STAGES = [*ALL_STAGES, *OPTIONAL_STAGES]
 
 
 # -- entry point -----------------------------------------------------------------------------------
@@ -252,10 +293,10 @@ def parse_args(argv: list[str]) -> tuple[FlipConfig, list[str]]:
     renamed = {old: new for new, old in RENAMED_STAGES.items()}
     for s in stages:
         if s in renamed:
-            raise InputError(f"stage {s!r} is now called {renamed[s]!r}; expected some of {list(ALL_STAGES)}")
-    unknown = [s for s in stages if s not in ALL_STAGES]
+            raise InputError(f"stage {s!r} is now called {renamed[s]!r}; expected some of {KNOWN_STAGES}")
+    unknown = [s for s in stages if s not in KNOWN_STAGES]
     if unknown:
-        raise InputError(f"unknown stage(s) {unknown}; expected some of {list(ALL_STAGES)}")
+        raise InputError(f"unknown stage(s) {unknown}; expected some of {KNOWN_STAGES}")
     if cfg.data.hdf5 and not Path(cfg.data.hdf5).exists():
         raise InputError(f"data.hdf5={cfg.data.hdf5}: no such file or folder (expected LIBERO HDF5 demos)")
     return cfg, stages
@@ -271,7 +312,7 @@ def check_run_dir(run: Run) -> None:
         diffs = [
             f"{k}: the run has {previous.get(k, '<missing>')!r}, now {now.get(k, '<missing>')!r}"
             for k in sorted(set(previous) | set(now))
-            if not k.startswith(("stages", "eval."))
+            if not k.startswith(("stages", "eval.", "ladder."))
             and previous.get(k, "<missing>") != now.get(k, "<missing>")
             # a field added to the config since the run was made, left at its default, is no difference
             and not (k not in previous and now.get(k) == defaults.get(k))

@@ -1,7 +1,8 @@
 """The run report: ``report.md`` with every stage's metric tables, training curves and links to media.
 
 Reads what the stages left in a run directory (``stages/<stage>.json``, TorchRL CSV logs under
-``<module>/logs``, PNG/MP4 files) and writes ``report.md`` beside them, plus ``training_curves.png``.
+``<module>/logs``, PNG/MP4 files, the acting ladder's ``ladder/ladder.json``) and writes ``report.md`` beside
+them, plus ``training_curves.png``.
 """
 
 from __future__ import annotations
@@ -12,6 +13,7 @@ from typing import Any
 
 import numpy as np
 
+from flip_rl.evaluation.ladder_table import ladder_markdown
 from flip_rl.io import write_text_atomic
 
 MODULES = ("autoencoder", "action", "dynamics", "value", "policy")
@@ -128,6 +130,9 @@ def write_report(run_dir: str | Path) -> Path:
     curves = plot_training_curves(run_dir, run_dir / "training_curves.png")
     if curves is not None:
         lines += ["## Training curves", "", f"![training curves]({curves.relative_to(run_dir)})", ""]
+    ladder = run_dir / "ladder" / "ladder.json"
+    if ladder.exists():
+        lines += ["## Acting ladder", "", ladder_markdown(json.loads(ladder.read_text())), ""]
     lines += ["## Metrics", ""]
     for name, r in results.items():
         body = {k: v for k, v in r.items() if k not in ("where", "seconds", "files", "made")}
