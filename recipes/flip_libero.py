@@ -26,6 +26,7 @@ from omegaconf import OmegaConf
 
 from flip_rl.config import FlipConfig, apply_threads, config_to_dict, load_config
 from flip_rl.errors import InputError
+from flip_rl.evaluation.ladder_rows import ordered_rows
 from flip_rl.io import write_text_atomic
 
 RECIPE_CONFIG = Path(__file__).with_name("config.yaml")
@@ -190,7 +191,7 @@ def stage_train_ladder_policies(run: Run) -> dict[str, Any]:
     but the variant; each resumes from its last checkpoint)."""
     import copy
 
-    from flip_rl.evaluation.ladder_rows import ordered_rows, row_variants
+    from flip_rl.evaluation.ladder_rows import row_variants
     from flip_rl.trainers import policy as policy_trainer
 
     cfg = run.cfg
@@ -344,6 +345,9 @@ def check_inputs(run: Run) -> None:
     for key, value in paths.items():
         if value and not Path(value).exists():
             raise InputError(f"{key}={value}: no such file or folder")
+    ordered_rows(list(cfg.ladder.rows))  # an unknown row name: refused before any stage runs
+    if cfg.ladder.episodes_per_task < 1:
+        raise InputError(f"ladder.episodes_per_task={cfg.ladder.episodes_per_task}; expected >= 1")
     store_doc = run.store / "store.json"
     if store_doc.exists():
         meta = json.loads(store_doc.read_text()).get("meta", {})

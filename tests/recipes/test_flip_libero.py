@@ -290,3 +290,21 @@ def test_run_dir_of_the_old_stage_name_counts_it_finished(tmp_path, capsys):
     new = {"where": "elsewhere", "made": "rerun"}
     (run_dir / "stages" / "long_horizon.json").write_text(json.dumps(new))
     assert run.done("long_horizon") == new
+
+
+def test_the_ladder_stages_are_opt_in(tmp_path, capsys):
+    """train_ladder_policies and ladder run only when named; the default run's stages stay as they were, and
+    ladder settings given later are no difference of the run dir's config."""
+    recipe = _load_recipe()
+    default, stages = recipe.parse_args([f"run_dir={tmp_path / 'run'}"])
+    assert "ladder" not in stages and "train_ladder_policies" not in stages
+    assert list(stages) == list(recipe.ALL_STAGES) and stages[-1] == "report"
+    _, named = recipe.parse_args(["stages=[train_ladder_policies,ladder]", "ladder.rows=[expert,dp]"])
+    assert named == ["train_ladder_policies", "ladder"]
+    assert set(recipe.OPTIONAL_STAGES) <= set(recipe.STAGES)
+    run_dir = tmp_path / "run"
+    assert recipe.main([f"run_dir={run_dir}", "stages=[]"]) == 0
+    assert recipe.main([f"run_dir={run_dir}", "stages=[]", "ladder.episodes_per_task=5"]) == 0
+    assert recipe.main([f"run_dir={run_dir}", "stages=[ladder]", "ladder.rows=[flip_x]"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown ladder row 'flip_x'" in err and len(err.strip().splitlines()) == 1, err

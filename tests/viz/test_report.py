@@ -26,3 +26,26 @@ def test_report_has_tables_curves_and_media(tmp_path):
     assert "| steps | 7 |" in text
     assert "![training curves](training_curves.png)" in text and (tmp_path / "training_curves.png").exists()
     assert "plan_eval/ep0.mp4" in text
+
+
+def test_report_includes_the_acting_ladder(tmp_path):
+    assert "## Acting ladder" not in write_report(tmp_path).read_text()
+    row = {
+        "name": "dp",
+        "acts": "the diffusion policy without plans",
+        "isolates": "the paper's baseline",
+        "tasks": {
+            "libero_10/0": {"episodes": 20, "successes": 7, "success_rate": 0.35, "ci95": [0.181, 0.567]}
+        },
+        "episodes": 20,
+        "successes": 7,
+        "success_rate": 0.35,
+        "ci95": [0.181, 0.567],
+        "mean_length": 250.0,
+        "shares": {"planner": 0.0, "policy": 0.1, "simulator": 0.9},
+    }
+    (tmp_path / "ladder").mkdir()
+    (tmp_path / "ladder" / "ladder.json").write_text(json.dumps({"tasks": ["libero_10/0"], "rows": [row]}))
+    text = write_report(tmp_path).read_text()
+    assert "## Acting ladder" in text
+    assert "| dp | 7/20 = 35 % [18, 57] | 7/20 = 35 % [18, 57] |" in text
