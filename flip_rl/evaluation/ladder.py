@@ -26,7 +26,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Any
 
-from flip_rl.config import FlipConfig
+from flip_rl.config import FlipConfig, config_to_dict
 from flip_rl.data.store import ClipStore
 from flip_rl.envs.experts import make_expert
 from flip_rl.envs.experts.base import ScriptedExpert
@@ -49,6 +49,7 @@ __all__ = [
     "ordered_rows",
     "policy_ckpt",
     "row_config",
+    "row_request",
     "row_init_state_ids",
     "row_variants",
     "run_ladder",
@@ -189,13 +190,24 @@ def evaluate_row(
     return evaluate_closed_loop(rcfg, ckpt, world_model, **common)
 
 
-def _row_request(cfg: FlipConfig, row: LadderRow, episodes: int) -> dict[str, Any]:
-    return {
-        "row": row.name,
-        "suite": cfg.env.suite,
-        "tasks": list(cfg.env.tasks),
-        "episodes_per_task": episodes,
-    }
+def row_request(cfg: FlipConfig, row: LadderRow, run_dir: str | Path, episodes: int) -> dict[str, Any]:
+    """What a finished row was asked for (its ``row.json``): the row, episodes per task, the env, eval and
+    planner settings of its config (less the worker count and videos, which change no outcome) and the
+    policy checkpoint's latest step. A row asked for the same again is skipped."""
+    rcfg = row_config(cfg, row)
+    latest = Path(run_dir) / f"policy_{row.variant}" / "ckpt" / "latest"
+    return json.loads(
+        json.dumps(
+            {
+                "row": row.name,
+                "episodes_per_task": int(episodes),
+                "env": config_to_dict(rcfg.env),
+                "eval": {k: v for k, v in config_to_dict(rcfg.eval).items() if k not in ("workers", "video")},
+                "planner": config_to_dict(rcfg.planner),
+                "policy_ckpt": latest.read_text().strip() if latest.exists() else None,
+            }
+        )
+    )
 
 
 def run_ladder(
@@ -210,8 +222,9 @@ def run_ladder(
     ``run_dir/ladder/<row>/`` and write ``run_dir/ladder/ladder.md`` and ``ladder.json``; the ladder's JSON
     (:func:`~flip_rl.evaluation.ladder_table.ladder_summary`) with ``evaluated`` / ``skipped`` row names.
 
-    A row whose ``row.json`` records this request (tasks, episodes per task) is finished and skipped; an
-    interrupted one continues its episode log. ``row_kwargs[name]``: extra :func:`evaluate_row` arguments."""
+    A row whose ``row.json`` records this request (:func:`row_request`) is finished and skipped; an
+    interrupted one continues its episode log. Every row's policy checkpoint is checked before any row runs.
+    ``row_kwargs[name]``: extra :func:`evaluate_row` arguments."""
     run_dir = Path(run_dir)
     names = list(cfg.ladder.rows if rows is None else rows)
     todo = ordered_rows(names)
@@ -219,12 +232,21 @@ def run_ladder(
         raise InputError("ladder: no rows to evaluate (ladder.rows is empty)")
     episodes = int(cfg.ladder.episodes_per_task if episodes is None else episodes)
     ladder_dir = run_dir / LADDER_DIR
+    requests = {row.name: row_request(cfg, row, run_dir, episodes) for row in todo}
+    finished = {
+        row.name
+        for row in todo
+        if (ladder_dir / row.name / ROW_FILE).exists()
+        and json.loads((ladder_dir / row.name / ROW_FILE).read_text()).get("request") == requests[row.name]
+    }
+    for row in todo:
+        if row.variant is not None and row.name not in finished:
+            policy_ckpt(run_dir, row)  # a missing checkpoint: refused before hours of other rows
     evaluated, skipped = [], []
     for row in todo:
         out = ladder_dir / row.name
-        request = _row_request(cfg, row, episodes)
-        done = out / ROW_FILE
-        if done.exists() and json.loads(done.read_text()).get("request") == request:
+        request, done = requests[row.name], out / ROW_FILE
+        if row.name in finished:
             skipped.append(row.name)
             continue
         result = evaluate_row(

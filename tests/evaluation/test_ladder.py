@@ -295,3 +295,24 @@ def test_the_expert_row_on_libero_for_one_short_episode(tmp_path):
     assert 0 < episode["control_seconds"] < episode["seconds"]  # the expert's own time is measured
     _, logged = read_episode_log(tmp_path / EPISODES_FILE)
     assert [(r["task"], r["init_state"], r["length"]) for r in logged] == [("libero_10/0", 0, 12)]
+
+
+def test_a_missing_checkpoint_is_refused_before_any_row_runs(tmp_path):
+    cfg, started = _cfg(), []
+    cfg.ladder.rows = ["expert", "flip_fv"]
+    kwargs = {"expert": {"make_env": expert_env_factory(started, []), "num_init_states": _fifty}}
+    with pytest.raises(InputError, match="ladder row 'flip_fv': no policy checkpoint at"):
+        run_ladder(cfg, tmp_path, episodes=1, row_kwargs=kwargs)
+    assert started == []
+
+
+def test_a_finished_row_asked_with_other_settings_runs_again(tmp_path):
+    cfg, started = _cfg(), []
+    cfg.ladder.rows = ["expert"]
+    kwargs = {"expert": {"make_env": expert_env_factory(started, []), "num_init_states": _fifty}}
+    run_ladder(cfg, tmp_path, episodes=1, row_kwargs=kwargs)
+    assert run_ladder(cfg, tmp_path, episodes=1, row_kwargs=kwargs)["skipped"] == ["expert"]
+    assert run_ladder(cfg, tmp_path, episodes=2, row_kwargs=kwargs)["evaluated"] == ["expert"]
+    assert started == [(0, 40), (1, 40), (0, 41), (1, 41)]  # the second request ran only its new episodes
+    cfg.eval.video = True  # no outcome depends on it
+    assert run_ladder(cfg, tmp_path, episodes=2, row_kwargs=kwargs)["skipped"] == ["expert"]
