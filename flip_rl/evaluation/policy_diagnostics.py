@@ -218,7 +218,8 @@ def between_demo_agreement(
 
 
 def demo_init_state_id(store: Any, episode_id: int) -> int:
-    """The LIBERO fixed init state a stored demo started from (recorded by collection in its HDF5 attrs)."""
+    """The LIBERO init state a stored demo started from (recorded by collection in its HDF5 attrs): a fixed
+    id 0 .. n-1, or a random placement's id (>= ``flip_rl.envs.libero.RANDOM_PLACEMENT_BASE``)."""
     info = store.episodes[int(episode_id)]
     file, demo = info.get("file"), info.get("demo")
     if not file or not demo:
