@@ -77,16 +77,26 @@ def recorded_train_states(policy_ckpt: str | Path) -> dict[str, list[int]] | Non
 
 
 def check_policy_train_states(
-    cfg: FlipConfig, policy_ckpt: str | Path, suite: str, tasks: Sequence[int], episodes: int
+    cfg: FlipConfig,
+    policy_ckpt: str | Path,
+    suite: str,
+    tasks: Sequence[int],
+    episodes: int,
+    init_state_ids: Mapping[int, Sequence[int]] | None = None,
 ) -> None:
-    """Refuse a closed loop over ``episodes`` init states per task that starts from an init state the policy
-    checkpoint records among its training demos' (one :class:`InputError`), unless ``eval.allow_train_states``."""
+    """Refuse a closed loop over ``episodes`` init states per task (``eval.init_state_offset`` on, or the
+    given ``init_state_ids`` per task) that starts from an init state the policy checkpoint records among its
+    training demos' (one :class:`InputError`), unless ``eval.allow_train_states``."""
     trained = recorded_train_states(policy_ckpt)
     if cfg.eval.allow_train_states or not trained:
         return
-    evaluated = eval_init_states(cfg, episodes)
     for task_id in tasks:
         key = f"{suite}/{int(task_id)}"
+        evaluated = (
+            eval_init_states(cfg, episodes)
+            if init_state_ids is None
+            else sorted(int(i) for i in init_state_ids[int(task_id)])
+        )
         both = set(trained.get(key, ())) & set(evaluated)
         if both:
             raise InputError(

@@ -83,6 +83,10 @@ def test_a_checkpoints_training_init_states_refuse_an_eval_there(tmp_path):
     check_policy_train_states(load_config("tiny", ["eval.init_state_offset=8"]), policy, "libero_10", [5], 10)
     allow = load_config("tiny", ["eval.init_state_offset=0", "eval.allow_train_states=true"])
     check_policy_train_states(allow, policy, "libero_10", [5], episodes=10)
+    # explicit init states per task are what is checked, not the offset's range
+    with pytest.raises(InputError, match="init states 1000000"):
+        check_policy_train_states(cfg, policy, "libero_10", [5], 2, init_state_ids={5: [20, 1000000]})
+    check_policy_train_states(cfg, policy, "libero_10", [5], 2, init_state_ids={5: [20, 1000001]})
 
 
 def test_a_checkpoint_without_the_record_is_not_checked(tmp_path):
