@@ -10,6 +10,11 @@
     td["obs", "fixture_pose"]              # K×7 float64, the jointless bodies' poses (not in sim_state)
     td["language_instruction"], td["success"], td["init_state_id"]
 
+A reset at one of LIBERO's fixed init states first seeds NumPy's global generator by ``(seed, init-state
+id)`` (``seed``: the last :meth:`set_seed`'s, 0 by default), because LIBERO drops the jointless fixtures
+(task 5's desk caddy) at a random place at every reset and the init state does not hold them: the same id
+gives the same scene whatever episodes ran before it, in any worker. A random placement (id >= 1,000,000)
+is seeded by its id alone.
 ``views=()`` builds no offscreen renderer (physics only, ~16 ms/step): scripted experts run this way and
 frames are re-rendered later from ``("obs","sim_state")`` with :class:`flip_rl.envs.replay.StateRenderer`,
 after it took the episode's ``("obs","fixture_pose")`` (:mod:`flip_rl.envs.fixtures`).
@@ -202,8 +207,19 @@ class FlipLiberoEnv(LiberoWrapper):
             if index >= RANDOM_PLACEMENT_BASE:  # LIBERO's own placement sampler, seeded by the id
                 self._placement_seed = index
                 return None
+            self._placement_seed = (self._fixture_seed, index)  # where the fixtures land (module docstring)
             return self.init_states[index]
-        return super()._select_init_state()
+        state = super()._select_init_state()
+        if state is not None:
+            self._placement_seed = (self._fixture_seed, self._current_init_state_index)
+        return state
+
+    _fixture_seed = 0  # set_seed's: with the init-state id, NumPy's seed at a fixed init state's reset
+
+    def _set_seed(self, seed: int | None) -> None:
+        super()._set_seed(seed)
+        if seed is not None:
+            self._fixture_seed = int(seed) % 2**32
 
     def _read_pixels(self, obs: dict) -> torch.Tensor:
         from robosuite import macros
@@ -293,7 +309,7 @@ class FlipLiberoEnv(LiberoWrapper):
         self._disable_robosuite_cameras(env)
         seed = getattr(self, "_placement_seed", None)
         if seed is not None:  # robosuite's placement samplers draw from NumPy's global generator
-            np.random.seed(seed % 2**32)
+            np.random.seed(seed % 2**32 if isinstance(seed, int) else [int(v) for v in seed])
         env.reset()
         pose = getattr(self, "_start_fixture_pose", None)
         if pose is not None:  # a registered start state: its jointless bodies where its episode had them

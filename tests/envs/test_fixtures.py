@@ -28,20 +28,32 @@ SIZE = 32
 
 @pytest.fixture(scope="module")
 def episodes():
-    """Two resets of task 5 at one init state whose caddies LIBERO placed apart."""
-    np.random.seed(3)  # LIBERO draws the placement from NumPy's global generator
+    """Resets of task 5 at one init state under two env seeds, whose caddies LIBERO placed apart, and one
+    more reset at the first seed after other episodes (first, second, again)."""
     env = make_libero_env("libero_10", TASK, image_size=SIZE, init_state_id=0)
     try:
+        env.set_seed(3)
         first = env.reset()
-        for _ in range(10):
+        for seed in range(4, 14):
+            env.set_seed(seed)
             second = env.reset()
             if np.abs(second[FIXTURE_POSE].numpy() - first[FIXTURE_POSE].numpy()).max() > 1e-3:
                 break
         else:
-            pytest.fail("ten resets placed the caddy at the same pose")
-        return first, second
+            pytest.fail("ten seeds placed the caddy at the same pose")
+        np.random.seed(123)  # whatever NumPy's generator holds, the reset reseeds it
+        env.set_seed(3)
+        env.reset()
+        again = env.reset()
+        return first, second, again
     finally:
         env.close()
+
+
+def test_the_same_init_state_and_seed_give_the_same_caddy(episodes):
+    first, second, again = episodes
+    assert np.array_equal(again[FIXTURE_POSE].numpy(), first[FIXTURE_POSE].numpy())
+    assert np.array_equal(again[PIXELS].numpy(), first[PIXELS].numpy())
 
 
 @pytest.fixture(scope="module")
@@ -56,7 +68,7 @@ def _frames(renderer, td):
 
 
 def test_env_records_the_caddy_pose(episodes, scene):
-    first, second = episodes
+    first, second, _ = episodes
     names = fixture_names(scene.sim.model)
     assert "desk_caddy_1_main" in names
     assert first[FIXTURE_POSE].shape == (len(names), 7)
@@ -67,13 +79,13 @@ def test_env_records_the_caddy_pose(episodes, scene):
 
 
 def test_rerender_with_the_episodes_poses_matches_its_frames(episodes, scene):
-    for td in episodes:
+    for td in episodes[:2]:
         scene.set_fixture_poses(td[FIXTURE_POSE].numpy())
         assert np.array_equal(_frames(scene, td), td[PIXELS].numpy())
 
 
 def test_rerender_without_them_shows_the_caddy_elsewhere(episodes, scene):
-    first, second = episodes
+    first, second, _ = episodes
     scene.set_fixture_poses(first[FIXTURE_POSE].numpy())
     wrong = _frames(scene, second)  # the second episode's state in the first episode's scene
     assert np.abs(wrong.astype(int) - second[PIXELS].numpy().astype(int)).mean() > 0.1
@@ -110,7 +122,7 @@ def test_bad_input_is_named(scene):
 def test_hdf5_rerender_places_fixtures_from_model_file(episodes, scene, tmp_path):
     """``load_episodes`` re-renders a demo in the scene its ``model_file`` describes, whatever the renderer
     showed before."""
-    first, second = episodes
+    first, second, _ = episodes
     task = get_task("libero_10", TASK)
     rows = TensorDict(
         {
