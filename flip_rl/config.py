@@ -485,6 +485,11 @@ class EvalConfig:
     # world model) or "oracle" (the scripted expert's continuation in a shadow simulator, exact tracks and
     # frames: flip_rl.planners.oracle; needs workers = 1)
     planner: str = "world_model"
+    # which env steps render the cameras: "agent" (only the frames the agent reads: those of its planning
+    # steps and the h - 1 before each; the others' pixels are marked not rendered; the same actions and
+    # outcomes as "every_step", 4× fewer renders at h = 2, n_action_steps = 8) or "every_step". With
+    # "agent", episode videos show the planning steps only (one frame per chunk, played in real time)
+    render: str = "agent"
 
 
 @dataclass

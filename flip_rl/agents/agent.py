@@ -15,6 +15,14 @@ Batched envs (leading batch dims) are handled row by row: each row keeps its own
 A ``"_step"`` entry (TorchRL's partial-step mask, one bool per row) leaves the rows it marks False alone:
 no history update, no planning, no action taken from their queue (their action is zeros).
 
+Rendering. The agent reads pixels only when it plans, the frames t-h+1 .. t of a planning step t; with its
+actions it writes ``"render"`` (1 bool per row): whether the observation the env returns next will be read
+(a row with l actions left after this step reads it iff l < h). An env built with ``render="on_request"``
+(:func:`flip_rl.envs.libero.make_libero_env`) renders its cameras only then and marks the other steps'
+``("obs","pixels")`` as not rendered (``("obs","rendered")`` False); others ignore the request. The same
+frames are read either way, so the actions are the same. A plan whose history holds a frame marked not
+rendered raises :class:`~flip_rl.errors.InputError`.
+
 Noise. By default the rows that need a chunk at one step are sampled together, from torch's global RNG
 (and the planner's own seed sequence). After :meth:`ActingAgent.seed_row` a row is sampled alone, with
 its own ``torch.Generator`` and its own planner seed state, so its episode acts exactly as it would in an
@@ -39,8 +47,10 @@ from flip_rl.data.schema import (
     LANGUAGE,
     LANGUAGE_EMBEDDING,
     PIXELS,
+    PIXELS_RENDERED,
     PROPRIO,
     QUERY_POINTS,
+    RENDER,
     grid_points,
 )
 from flip_rl.errors import InputError
@@ -107,12 +117,13 @@ class ActingAgent(TensorDictModuleBase):
         )
         self.action_key = action_key
         self.in_keys = [PIXELS, PROPRIO, LANGUAGE]
-        self.out_keys = [action_key, REPLANNED]
+        self.out_keys = [action_key, REPLANNED, RENDER]
         # a full output spec lets TorchRL collectors skip their dry-run call (which would plan once)
         self.spec = Composite(
             {
                 action_key: Unbounded(shape=(dims.action_dim,)),
                 REPLANNED: Unbounded(shape=(1,), dtype=torch.bool),
+                RENDER: Unbounded(shape=(1,), dtype=torch.bool),
             }
         )
         self._language_cache: dict[str, torch.Tensor] = {}
@@ -126,6 +137,7 @@ class ActingAgent(TensorDictModuleBase):
         """Forget every row's history and action queue (the next call starts new episodes)."""
         self._hist_pix: torch.Tensor | None = None
         self._hist_prop: torch.Tensor | None = None
+        self._hist_rendered: torch.Tensor | None = None  # n×h bool: the history frame was rendered
         self._queue: torch.Tensor | None = None
         self._left: torch.Tensor | None = None  # actions left in each row's queue
         self.plan_calls = 0  # calls of plan_and_act (every row needing a chunk, or one seeded row)
@@ -187,26 +199,37 @@ class ActingAgent(TensorDictModuleBase):
         return torch.stack([self._language_cache[t] for t in texts])
 
     def _update_history(
-        self, pix: torch.Tensor, prop: torch.Tensor, new: torch.Tensor, active: torch.Tensor
+        self,
+        pix: torch.Tensor,
+        prop: torch.Tensor,
+        rendered: torch.Tensor,
+        new: torch.Tensor,
+        active: torch.Tensor,
     ) -> None:
         h = self.policy.dims.history
         n = pix.shape[0]
         if self._hist_pix is None or self._hist_pix.shape[0] != n:
             self._hist_pix = pix[:, None].repeat_interleave(h, 1).clone()
             self._hist_prop = prop[:, None].repeat_interleave(h, 1).clone()
+            self._hist_rendered = rendered[:, None].repeat_interleave(h, 1).clone()
             self._left = torch.zeros(n, dtype=torch.long)
             self._queue = torch.zeros(n, self.n_action_steps, self.policy.dims.action_dim)
             return
         if active.all():
             self._hist_pix = torch.cat([self._hist_pix[:, 1:], pix[:, None]], 1)
             self._hist_prop = torch.cat([self._hist_prop[:, 1:], prop[:, None]], 1)
+            self._hist_rendered = torch.cat([self._hist_rendered[:, 1:], rendered[:, None]], 1)
         else:
             self._hist_pix[active] = torch.cat([self._hist_pix[active, 1:], pix[active, None]], 1)
             self._hist_prop[active] = torch.cat([self._hist_prop[active, 1:], prop[active, None]], 1)
+            self._hist_rendered[active] = torch.cat(
+                [self._hist_rendered[active, 1:], rendered[active, None]], 1
+            )
         new = new & active
         if new.any():
             self._hist_pix[new] = pix[new][:, None].repeat_interleave(h, 1)
             self._hist_prop[new] = prop[new][:, None].repeat_interleave(h, 1)
+            self._hist_rendered[new] = rendered[new][:, None].repeat_interleave(h, 1)
             self._left[new] = 0
 
     # -- acting --------------------------------------------------------------------------------------
@@ -228,7 +251,9 @@ class ActingAgent(TensorDictModuleBase):
         new = torch.zeros(n, dtype=torch.bool) if init is None else init.reshape(n).bool().cpu()
         step = flat.get("_step", None)  # TorchRL's partial-step mask
         active = torch.ones(n, dtype=torch.bool) if step is None else step.reshape(n).bool().cpu()
-        self._update_history(pix.cpu(), prop.float().cpu(), new, active)
+        rendered = flat.get(PIXELS_RENDERED, None)
+        rendered = torch.ones(n, dtype=torch.bool) if rendered is None else rendered.reshape(n).bool().cpu()
+        self._update_history(pix.cpu(), prop.float().cpu(), rendered, new, active)
         need = (self._left == 0) & active
         if need.any():
             self._plan(flat, need)
@@ -238,11 +263,21 @@ class ActingAgent(TensorDictModuleBase):
             action[~active] = 0.0
         self._left[active] -= 1
         self.calls += 1
+        # the next observation is read iff the next plan's history reaches back to it (module docstring)
+        render = (self._left < self.policy.dims.history) | ~active
         tensordict.set(self.action_key, action.reshape(*batch, -1).to(pix.device))
         tensordict.set(REPLANNED, need.reshape(*batch, 1).to(pix.device))
+        tensordict.set(RENDER, render.reshape(*batch, 1).to(pix.device))
         return tensordict
 
     def _plan(self, flat: TensorDictBase, rows: torch.Tensor) -> None:
+        unrendered = rows & ~self._hist_rendered.all(1)
+        if unrendered.any():
+            raise InputError(
+                f"ActingAgent: the plan at call {self.calls} (row(s) {unrendered.nonzero().reshape(-1).tolist()}) "
+                f"reads a frame the env did not render ({PIXELS_RENDERED} False): step the env with the "
+                f"agent's {RENDER!r} requests"
+            )
         language = self._language(flat, flat.shape[0])
         alone = [i for i in rows.nonzero().reshape(-1).tolist() if i in self._row_noise]
         together = rows.clone()

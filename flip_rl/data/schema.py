@@ -28,6 +28,8 @@ import torch
 PIXELS = ("obs", "pixels")
 PROPRIO = ("obs", "proprio")
 SIM_STATE = ("obs", "sim_state")
+PIXELS_RENDERED = ("obs", "rendered")  # 1 bool: PIXELS holds this state's frames (False: zeros)
+RENDER = "render"  # env input, 1 bool: render the cameras at the state this step reaches (envs.libero)
 FIXTURE_POSE = ("obs", "fixture_pose")  # K×7 float64, the scene's jointless bodies (flip_rl.envs.fixtures)
 FLOW_POINTS = ("flow", "points")
 FLOW_VISIBLE = ("flow", "visible")

@@ -10,6 +10,12 @@
     td["obs", "fixture_pose"]              # K×7 float64, the jointless bodies' poses (not in sim_state)
     td["language_instruction"], td["success"], td["init_state_id"]
 
+``render="on_request"`` renders the cameras of a step only when its input asks (``"render"``, 1 bool, declared
+in the state spec, absent = render; resets always render); ``("obs","rendered")`` (1 bool) says whether
+``("obs","pixels")`` holds that state's frames (False: zeros). An acting agent that reads pixels only at its
+planning steps writes the request (:class:`flip_rl.agents.agent.ActingAgent`); the default ``"every_step"``
+renders every step, as before.
+
 ``views=()`` builds no offscreen renderer (physics only, ~16 ms/step): scripted experts run this way and
 frames are re-rendered later from ``("obs","sim_state")`` with :class:`flip_rl.envs.replay.StateRenderer`,
 after it took the episode's ``("obs","fixture_pose")`` (:mod:`flip_rl.envs.fixtures`).
@@ -64,6 +70,9 @@ def _noise_scale(noise: float | Sequence[float]) -> np.ndarray:
 # this env's keys (the schema in flip_rl.data.schema names the same ones; envs sit below data)
 EXPERT_ACTION = "expert_action"
 EXPERT_EXECUTED_ACTION = "expert_executed_action"
+RENDER = "render"  # input, 1 bool: render the cameras at the state this step reaches (render="on_request")
+RENDERED = ("obs", "rendered")  # 1 bool: ("obs","pixels") holds this state's frames (False: zeros)
+RENDER_MODES = ("every_step", "on_request")
 # init-state ids from here on are random placements: LIBERO's placement sampler seeded by the id
 RANDOM_PLACEMENT_BASE = 1_000_000
 # init-state ids from here on are registered start states (FlipLiberoEnv.register_start_state): any saved
@@ -97,8 +106,13 @@ class FlipLiberoEnv(LiberoWrapper):
         expert_noise: float | Sequence[float] = 0.0,
         expert_noise_correlation: float = 0.9,
         object_state: bool = False,
+        render: str = "every_step",
         **kwargs: Any,
     ):
+        if render not in RENDER_MODES:
+            raise InputError(f"render={render!r}; expected one of {', '.join(RENDER_MODES)}")
+        self.render_when = render
+        self._render_next = True  # what _observe renders: set per step from the input's RENDER
         self.object_state = bool(object_state)
         self.expert = expert
         self.expert_idle_steps = expert_idle_steps
@@ -156,6 +170,8 @@ class FlipLiberoEnv(LiberoWrapper):
         if self.views:
             pixels = self._read_pixels(obs)
             observation["pixels"] = Unbounded(shape=pixels.shape, dtype=torch.uint8, device=self.device)
+            if self.on_request:
+                observation["rendered"] = Categorical(2, dtype=torch.bool, shape=(1,), device=self.device)
         self.observation_spec = Composite(
             obs=observation,
             language_instruction=NonTensor(shape=(), example_data=self.instruction, device=self.device),
@@ -182,6 +198,10 @@ class FlipLiberoEnv(LiberoWrapper):
             dtype=torch.float32,
             device=self.device,
         )
+        if self.on_request:
+            self.state_spec = Composite(
+                {RENDER: Categorical(2, dtype=torch.bool, shape=(1,), device=self.device)}, shape=()
+            )
         self.reward_spec = Bounded(low=0.0, high=1.0, shape=(1,), device=self.device)
         self.done_spec = Composite(
             done=Categorical(2, dtype=torch.bool, shape=(1,), device=self.device),
@@ -205,12 +225,21 @@ class FlipLiberoEnv(LiberoWrapper):
             return self.init_states[index]
         return super()._select_init_state()
 
+    @property
+    def on_request(self) -> bool:
+        """Cameras render only at the steps whose input asks (``render="on_request"``, module docstring)."""
+        return self.render_when == "on_request" and bool(self.views)
+
     def _read_pixels(self, obs: dict) -> torch.Tensor:
         from robosuite import macros
 
         frames = []
         for view in self.views:
-            image = obs[f"{view}_image"]
+            image = obs.get(f"{view}_image")
+            if image is None:  # not rendered at this step (render="on_request")
+                size = self._image_size
+                frames.append(torch.zeros(3, size, size, dtype=torch.uint8))
+                continue
             if macros.IMAGE_CONVENTION == "opengl":
                 image = upright(image)
             frames.append(torch.from_numpy(np.ascontiguousarray(image)).permute(2, 0, 1))
@@ -246,6 +275,8 @@ class FlipLiberoEnv(LiberoWrapper):
         )
         if self.views:
             out["obs", "pixels"] = self._read_pixels(obs)
+        if self.on_request:
+            out["obs", "rendered"] = torch.tensor([self._render_next], dtype=torch.bool)
         if self.expert is not None and self._expert_ready:
             action = np.asarray(self.expert.act(obs), dtype=np.float64).reshape(-1)
             if self.expert.finished:
@@ -279,7 +310,7 @@ class FlipLiberoEnv(LiberoWrapper):
 
         env.sim.forward()
         obs = dict(env.env._get_observations(force_update=True))
-        if self.views:
+        if self.views and self._render_next:
             render_context_for_this_thread(env.sim)  # this scene's context, current in this thread
             set_antialias(env.sim, self.antialias)  # no-op unless the context was rebuilt
             size = self._image_size
@@ -305,6 +336,7 @@ class FlipLiberoEnv(LiberoWrapper):
         return self._observe(env)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs: Any) -> TensorDictBase:
+        self._render_next = True  # an episode's first frame is always rendered
         init_state = self._select_init_state()
         self.current_init_state_id = self._current_init_state_index
         obs = self._raw_reset(self._env, init_state)
@@ -325,10 +357,14 @@ class FlipLiberoEnv(LiberoWrapper):
         out = self._read_obs(obs, success=bool(self._env.check_success()))
         self._episode_count += 1
         out.update(self.full_done_spec.zero())
+        if self.on_request:
+            out[RENDER] = torch.ones(1, dtype=torch.bool)  # the state spec's entry: render (the default)
         return out
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict.get("action").detach().cpu().numpy().astype(np.float64)
+        request = tensordict.get(RENDER, None) if self.on_request else None
+        self._render_next = True if request is None else bool(request.reshape(-1)[0])
         self._env.step(action)
         self._elapsed += 1
         obs = self._observe(self._env)
@@ -417,6 +453,7 @@ def make_libero_env(
     antialias: bool = False,
     device: str | torch.device = "cpu",
     *,
+    render: str = "every_step",
     init_state_mode: Literal["cycle", "fixed", "random"] | None = None,
     env_kwargs: dict | None = None,
     **kwargs: Any,
@@ -427,6 +464,8 @@ def make_libero_env(
     them from 0 (``init_state_mode`` overrides). ``settle_steps`` no-op steps follow (never recorded:
     after ``set_init_state`` free objects start slightly inside the table on mujoco 3.x). Episodes end
     at the first successful step (terminated) or after ``max_episode_steps`` (truncated).
+    ``render``: ``"every_step"``, or ``"on_request"`` (cameras rendered only at the steps whose input's
+    ``"render"`` is True; module docstring).
     Extra ``kwargs`` go to TorchRL's ``LiberoWrapper`` (e.g. ``group_repeats``).
     """
     if int(image_size) <= 0:
@@ -463,6 +502,7 @@ def make_libero_env(
         max_episode_steps=int(max_episode_steps),
         settle_steps=int(settle_steps),
         device=device,
+        render=render,
         **kwargs,
     )
     env.task_suite, env.task_id = suite, int(task_id)

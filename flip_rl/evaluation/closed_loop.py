@@ -10,6 +10,12 @@ states from ``init_state_offset``. An episode ends at the first successful step 
 episode length, planning / control / simulator time; one mp4 per episode (both camera views, the
 current video plan with its flow tracks) when ``video`` is on.
 
+Rendering. With ``eval.render = "agent"`` (the default) the env renders its cameras only at the steps whose
+frames the agent reads (its ``"render"`` requests, :mod:`flip_rl.agents.agent`): the same frames, so the
+same actions and outcomes as ``"every_step"``, with h / n_action_steps of the renders (a quarter at h = 2,
+8 actions per chunk). Episode videos then hold the planning steps' frames only, at ``20 / n_action_steps``
+fps (real time).
+
 Workers. With ``eval.workers = N > 1`` a task's episodes run in N LIBERO envs at once, one per worker
 process (TorchRL ``ParallelEnv``), and the agent is called once per step on the N stacked observations
 (:func:`run_task_parallel`). A worker whose episode ends starts the next init state not yet handed out
@@ -56,7 +62,7 @@ from flip_rl.agents.agent import REPLANNED, ActingAgent
 from flip_rl.checkpoint import CheckpointError, read_meta, tensors_crc
 from flip_rl.config import FlipConfig
 from flip_rl.data.language import make_language_encoder
-from flip_rl.data.schema import ACTION, FIXTURE_POSE, PIXELS, SIM_STATE
+from flip_rl.data.schema import ACTION, FIXTURE_POSE, PIXELS, PIXELS_RENDERED, SIM_STATE
 from flip_rl.data.spec import DataSpec
 from flip_rl.envs import libero_tasks
 from flip_rl.envs.libero import make_libero_env
@@ -217,6 +223,18 @@ class AgentEnv(TransformedEnv):
         return super()._reset(tensordict, **kwargs)
 
 
+RENDER_SETTINGS = {"agent": "on_request", "every_step": "every_step"}  # eval.render → the env's render
+
+
+def check_render(render: Any) -> str:
+    """``eval.render`` → the env's ``render`` argument (:func:`~flip_rl.envs.libero.make_libero_env`)."""
+    if render not in RENDER_SETTINGS:
+        raise InputError(
+            f"eval.render={render!r}; expected agent (render only the frames the agent reads) or every_step"
+        )
+    return RENDER_SETTINGS[render]
+
+
 def make_agent_env(
     cfg: FlipConfig,
     suite: str,
@@ -224,9 +242,12 @@ def make_agent_env(
     image_size: int,
     init_state_offset: int,
     init_state_ids: Sequence[int] | None = None,
+    render: str = "every_step",
 ) -> AgentEnv:
     """LIBERO task env (views of the config) with an ``is_init`` flag, cycling init states from the offset
-    (or through ``init_state_ids``, in that order; ``reset(init_state_id=k)`` picks one, :class:`AgentEnv`)."""
+    (or through ``init_state_ids``, in that order; ``reset(init_state_id=k)`` picks one, :class:`AgentEnv`).
+    ``render``: an ``eval.render`` value; ``"agent"`` renders only the frames the agent asks for (trajectories
+    then hold zeros for the others' pixels)."""
     env = make_libero_env(
         suite,
         task_id,
@@ -236,6 +257,7 @@ def make_agent_env(
         max_episode_steps=cfg.eval.max_episode_steps or cfg.env.max_episode_steps,
         antialias=cfg.env.antialias,
         object_state=cfg.env.object_state,
+        render=check_render(render),
         init_state_mode="cycle",
         group_repeats=1,
         group_id_mode="init_state",  # stamps each step with its init state index ("group_id")
@@ -252,14 +274,20 @@ def episode_frames(
 ) -> list[np.ndarray]:
     """RGB frames of one episode: every camera view, the current video plan's first view at the step executed,
     and (when the plan has flows) the same plan frame under its flow tracks (the dots of a whole grid would
-    hide the plan if drawn on the only copy). ``plans``: the episode's plans (default ``agent.plan_log``)."""
+    hide the plan if drawn on the only copy). ``plans``: the episode's plans (default ``agent.plan_log``).
+    A trajectory with unrendered steps (``("obs","rendered")`` False) gives its planning steps' frames only
+    (:func:`video_fps`)."""
     pixels = traj.get(PIXELS)  # T×V×3×H×W
     replanned = traj.get(REPLANNED).reshape(-1).tolist()
+    every_step = _every_step_rendered(traj)
     plans = list(agent.plan_log if plans is None else plans)
     frames, plan_i, since = [], -1, 0
     for t in range(pixels.shape[0]):
         if replanned[t]:
             plan_i, since = min(plan_i + 1, len(plans) - 1), 0
+        if not (every_step or replanned[t]):
+            since += 1
+            continue
         cols = [frame_to_hwc(pixels[t, v], scale) for v in range(pixels.shape[1])]
         if 0 <= plan_i < len(plans) and "video" in plans[plan_i]:
             video, flow = plans[plan_i]["video"], plans[plan_i].get("flow")
@@ -271,6 +299,20 @@ def episode_frames(
         frames.append(np.concatenate(cols, axis=1))
         since += 1
     return frames
+
+
+VIDEO_FPS = 20  # env steps per second of an episode video with every step's frame
+
+
+def _every_step_rendered(traj: TensorDictBase) -> bool:
+    rendered = traj.get(PIXELS_RENDERED, None)
+    return rendered is None or bool(rendered.all())
+
+
+def video_fps(traj: TensorDictBase, agent: ActingAgent) -> float:
+    """Frame rate of :func:`episode_frames`' video of ``traj``: ``VIDEO_FPS``, or ``VIDEO_FPS / n_action_steps``
+    when it holds the planning steps only (real time either way)."""
+    return float(VIDEO_FPS) if _every_step_rendered(traj) else VIDEO_FPS / agent.n_action_steps
 
 
 def run_task(
@@ -318,7 +360,7 @@ def run_task(
             }
             result["env_seconds"] = seconds - result["planning_seconds"] - result["control_seconds"]
             if video_dir is not None:
-                _write_video(video_dir, desc, result, episode_frames(traj, agent))
+                _write_video(video_dir, desc, result, episode_frames(traj, agent), video_fps(traj, agent))
             out.append(result)
             if on_episode is not None:
                 on_episode(result)
@@ -339,10 +381,12 @@ def run_task(
     return out
 
 
-def _write_video(video_dir: Path, desc: str, result: dict[str, Any], frames: list[np.ndarray]) -> None:
+def _write_video(
+    video_dir: Path, desc: str, result: dict[str, Any], frames: list[np.ndarray], fps: float
+) -> None:
     ok = "ok" if result["success"] else "fail"
     path = video_dir / f"{desc}_init{result['init_state']}_{ok}.mp4"
-    write_mp4(path, frames, fps=20)
+    write_mp4(path, frames, fps=fps)
     result["video"] = str(path)
 
 
@@ -415,7 +459,8 @@ def run_task_parallel(
         if video_dir is not None:
             plans = [p for p in agent.plan_log if p.get("row") == w]
             traj = torch.stack(row_frames[w])
-            _write_video(video_dir, desc, result, episode_frames(traj, agent, plans=plans))
+            frames = episode_frames(traj, agent, plans=plans)
+            _write_video(video_dir, desc, result, frames, video_fps(traj, agent))
         row_frames[w] = []
         if keep is not None and row_kept[w]:
             keep[int(row_init[w])] = torch.stack(row_kept[w])
@@ -441,7 +486,9 @@ def run_task_parallel(
                         )
             if video_dir is not None:
                 for w in active.nonzero().reshape(-1).tolist():
-                    row_frames[w].append(td[w].select(PIXELS, REPLANNED).clone())
+                    row_frames[w].append(
+                        td[w].select(PIXELS, REPLANNED, PIXELS_RENDERED, strict=False).clone()
+                    )
             if keep is not None:
                 for w in active.nonzero().reshape(-1).tolist():
                     row_kept[w].append(td[w].select(*keep_keys).clone())
@@ -589,8 +636,9 @@ def libero_agent_env(
     """:func:`make_agent_env` with the task and init states last, the ``make_env(task_id, init_state_ids)``
     of :func:`evaluate_closed_loop` once ``functools.partial`` binds the rest (a module-level function, so
     the partial pickles into env worker processes). ``image_size``: H = W of the policy's frames, px;
-    ``offset``: the first init state; ``init_ids``: the init states the env cycles through, in order."""
-    return make_agent_env(cfg, suite, task_id, image_size, offset, init_ids)
+    ``offset``: the first init state; ``init_ids``: the init states the env cycles through, in order;
+    rendering as ``cfg.eval.render``."""
+    return make_agent_env(cfg, suite, task_id, image_size, offset, init_ids, render=cfg.eval.render)
 
 
 def check_workers(workers: Any) -> int:
@@ -712,6 +760,7 @@ def evaluate_closed_loop(
         raise InputError(f"episodes={episodes}; expected >= 1")
     offset = int(cfg.eval.init_state_offset)
     workers = check_workers(cfg.eval.workers)
+    check_render(cfg.eval.render)
     check_init_states(suite, tasks, episodes, offset, num_init_states or _libero_init_state_count(suite))
     check_policy_tasks(policy_ckpt, suite, tasks)
     out = Path(out_dir) if out_dir is not None else None
@@ -738,6 +787,7 @@ def evaluate_closed_loop(
                 info = {
                     "policy_ckpt": str(policy_ckpt),
                     "workers": workers,  # not a setting: outcomes do not depend on it
+                    "render": cfg.eval.render,  # nor on this
                     "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
                 }
                 done = open_episode_log(log, setting, info, restart=restart)

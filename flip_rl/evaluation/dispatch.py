@@ -93,7 +93,13 @@ def evaluate_with_oracle_plans(
 
     def make_env(task_id: int, init_state_ids: list[int]):
         env = make_agent_env(
-            cfg, suite, task_id, agent.policy.dims.image_size, cfg.eval.init_state_offset, init_state_ids
+            cfg,
+            suite,
+            task_id,
+            agent.policy.dims.image_size,
+            cfg.eval.init_state_offset,
+            init_state_ids,
+            render=cfg.eval.render,
         )
         planner.attach(env.base_env)
         env.append_transform(OracleRecorder(planner))

@@ -26,7 +26,7 @@ def frame_to_hwc(frame: torch.Tensor, scale: int = 1) -> np.ndarray:
     return cv2.resize(img, None, fx=scale, fy=scale, interpolation=cv2.INTER_NEAREST)
 
 
-def write_mp4(path: str | os.PathLike, frames: list[np.ndarray], fps: int = 8) -> Path:
+def write_mp4(path: str | os.PathLike, frames: list[np.ndarray], fps: float = 8) -> Path:
     """Write RGB frames (each H×W×3 uint8, same size) as an mp4, atomically."""
     path = Path(path)
     if not frames:
