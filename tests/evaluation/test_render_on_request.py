@@ -10,7 +10,13 @@ from torchrl.envs import InitTracker, TransformedEnv
 from flip_rl.config import FlipConfig
 from flip_rl.data.schema import ACTION, PIXELS, PIXELS_RENDERED, RENDER
 from flip_rl.errors import InputError
-from flip_rl.evaluation.closed_loop import check_render, episode_frames, evaluate_closed_loop, run_task, video_fps
+from flip_rl.evaluation.closed_loop import (
+    check_render,
+    episode_frames,
+    evaluate_closed_loop,
+    run_task,
+    video_fps,
+)
 
 from .parallel_fakes import ActionSumEnvFactory
 
