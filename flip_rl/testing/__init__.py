@@ -11,7 +11,8 @@ tests and benchmarks exercise the real code without real data or checkpoints. On
   tasks with successful and failed episodes (the value module's tests);
 - :mod:`flip_rl.testing.world_models`: ``random_world_model``, real action / dynamics / value modules of a
   config's sizes, randomly initialised, bundled for planning;
-- :mod:`flip_rl.testing.agents`: ``random_dp_agent``, an untrained diffusion-policy acting agent;
+- :mod:`flip_rl.testing.agents`: ``random_agent`` / ``random_dp_agent``, an untrained acting agent (a planning
+  variant with the beam search over a random world model);
 - :mod:`flip_rl.testing.benchmark_args`: the ``--store`` / ``--run-dir`` checks of the training benchmarks.
 
 The library never imports this package (an import-linter contract in ``pyproject.toml`` checks it); it may
