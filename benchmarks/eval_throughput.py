@@ -16,9 +16,11 @@ entry at the preset's policy settings with random weights (its output layer star
 arm still and every episode runs to the step limit; its time per chunk is what a trained agent of that size
 costs; ``fv`` plans with the preset's beam search over a random world model), or the policy checkpoint
 ``--policy``. Wall-clock time covers everything an evaluation does per task (worker start-up, env builds,
-resets, steps); printed per setting with the load average before and after, the speed-up over the agent's
-first setting, and whether the per-episode outcomes agree across settings (they should: each episode has
-its own seed, and the agent reads the same frames whatever is rendered).
+resets, steps); "w/o env builds" counts the episodes' own seconds only (their steps and the resets between
+them, per worker): the rate of a long evaluation, where one env build per task and worker is negligible.
+Printed per setting with the load average before and after, the speed-up over the agent's first setting,
+and whether the per-episode outcomes agree across settings (they should: each episode has its own seed,
+and the agent reads the same frames whatever is rendered).
 """
 
 from __future__ import annotations
@@ -89,7 +91,9 @@ def main(argv: list[str] | None = None) -> int:
                 outcomes[name, render, workers] = [
                     (r["task"], r["init_state"], r["success"], r["length"]) for r in episodes
                 ]
-                row = (name, render, workers, len(episodes), steps, wall, load0[0], load1[0])
+                # the episodes' own seconds (reset to end; no env build), per worker: a long evaluation's rate
+                busy = sum(r["seconds"] for r in episodes) / min(workers, len(episodes))
+                row = (name, render, workers, len(episodes), steps, wall, busy, load0[0], load1[0])
                 rows.append((*row, result["success_rate"]))
     lines = [
         f"{args.suite} task(s) {args.tasks}, {args.episodes} episode(s) per task from init state "
@@ -100,15 +104,16 @@ def main(argv: list[str] | None = None) -> int:
         f"MUJOCO_GL={os.environ.get('MUJOCO_GL', 'unset')}",
         "",
         "| policy | eval.render | workers | episodes | env steps | wall s | episodes/hour | env steps/s | "
-        "speed-up | success | load avg before → after |",
-        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---|",
+        "speed-up | episodes/hour w/o env builds | speed-up w/o builds | success | load avg before → after |",
+        "|---|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|---:|---|",
     ]
-    base: dict[str, float] = {}
-    for name, render, workers, n, steps, wall, l0, l1, success in rows:
-        base.setdefault(name, n / wall)
+    base: dict[str, tuple[float, float]] = {}
+    for name, render, workers, n, steps, wall, busy, l0, l1, success in rows:
+        b_wall, b_busy = base.setdefault(name, (n / wall, n / busy))
         lines.append(
             f"| {name} | {render} | {workers} | {n} | {steps} | {wall:.1f} | {3600 * n / wall:.1f} | "
-            f"{steps / wall:.2f} | {n / wall / base[name]:.2f}× | {success:.2f} | {l0:.2f} → {l1:.2f} |"
+            f"{steps / wall:.2f} | {n / wall / b_wall:.2f}× | {3600 * n / busy:.1f} | {n / busy / b_busy:.2f}× | "
+            f"{success:.2f} | {l0:.2f} → {l1:.2f} |"
         )
     first: dict[str, list] = {}
     for key, o in outcomes.items():
