@@ -72,18 +72,17 @@ def test_unread_frames_are_not_rendered_and_the_actions_are_the_same(tmp_path):
     assert video_fps(asked, agent) == 20 / 8 and video_fps(every, agent) == 20
 
 
-@pytest.mark.parametrize("workers", [1, 2])
-def test_the_outcomes_do_not_depend_on_rendering(tmp_path, workers):
+def test_the_outcomes_do_not_depend_on_rendering(tmp_path):
     agent = noisy_dp_agent()
     results = {}
-    for on_request in (False, True):
-        results[on_request] = evaluate_closed_loop(
-            _cfg(workers, video=on_request),
+    for on_request, workers in ((False, 1), (True, 1), (True, 2)):
+        results[on_request, workers] = evaluate_closed_loop(
+            _cfg(workers, video=workers == 2),
             "no-checkpoint",
             suite="fake",
             tasks=[0],
             episodes=3,
-            out_dir=tmp_path / f"eval{on_request}" if on_request else None,
+            out_dir=tmp_path / "eval" if workers == 2 else None,
             agent=agent,
             make_env=ActionSumEnvFactory(tmp_path / "log", on_request),
             num_init_states=lambda task_id: 50,
@@ -92,10 +91,10 @@ def test_the_outcomes_do_not_depend_on_rendering(tmp_path, workers):
         k: [(r["init_state"], r["success"], r["length"]) for r in v["per_episode"]["fake/0"]]
         for k, v in results.items()
     }
-    assert outcomes[True] == outcomes[False]
+    assert outcomes[True, 1] == outcomes[True, 2] == outcomes[False, 1]
     # the workers skipped the unread frames: their videos hold one frame per chunk (the episodes run 3, 6, 12)
     counts = {}
-    for path in (tmp_path / "evalTrue" / "videos").glob("*.mp4"):
+    for path in (tmp_path / "eval" / "videos").glob("*.mp4"):
         video = cv2.VideoCapture(str(path))
         counts[path.name.split("_")[1]] = int(video.get(cv2.CAP_PROP_FRAME_COUNT))
         video.release()
