@@ -492,6 +492,11 @@ class EvalConfig:
     # otherwise: flip_rl/evaluation/train_states.py); for diagnostics only, such as dp on its own training
     # states ("train-state dp")
     allow_train_states: bool = False
+    # which env steps render the cameras: "agent" (only the frames the agent reads: those of its planning
+    # steps and the h - 1 before each; the others' pixels are marked not rendered; the same actions and
+    # outcomes as "every_step", 4× fewer renders at h = 2, n_action_steps = 8) or "every_step". With
+    # "agent", episode videos show the planning steps only (one frame per chunk, played in real time)
+    render: str = "agent"
 
 
 @dataclass
