@@ -554,6 +554,27 @@ PRESETS: dict[str, dict[str, Any]] = {
         "policy": {"train": {"steps": 8000, "ema_decay": 0.99}},
         "eval": {"episodes_per_task": 4},
     },
+    # The acting ladder on LIBERO-10 task 5 (book into the caddy) on two CPU cores, resumable stage by stage
+    # and episode by episode: `python recipes/flip_libero.py preset=ladder_task5` runs every stage and the
+    # ladder (the recipe's PRESET_STAGES). As LIBERO and the paper do: 50 demos from random placements for
+    # the world model, the policy on the actions of the first 10, evaluation on LIBERO's fixed init states
+    # 0-19. Budgets: the world model's are cpu_hour's; the policy's is the one measured on task 5 (8,000
+    # steps: benchmarks/results/policy_task5.md); 300 env steps per episode (the expert needs 128-158)
+    "ladder_task5": {
+        "run_dir": "runs/ladder_task5",
+        "env": {"tasks": [5]},
+        "collect": {"episodes_per_task": 50, "placements": "random"},
+        "autoencoder": {"train": {"steps": 1500, "ema_decay": 0.995}},
+        "action": {"train": {"steps": 3000, "ema_decay": 0.995}},
+        "dynamics": {"train": {"steps": 2000, "ema_decay": 0.995}},
+        "value": {"train": {"steps": 1000, "ema_decay": 0.995}},
+        "policy": {"labelled_episodes_per_task": 10, "train": {"steps": 8000, "ema_decay": 0.99}},
+        "eval": {"episodes_per_task": 20, "init_state_offset": 0, "max_episode_steps": 300, "workers": 2},
+        "ladder": {
+            "rows": ["expert", "dp", "train_state_dp", "oracle_fv", "flip_fv", "flip_nv_fv"],
+            "episodes_per_task": 20,
+        },
+    },
     # FLIP on LIBERO-10 for a GPU. Sources of each setting: "paper" = the FLIP paper (ICLR 2025; its model
     # tables as in docs/design.md), "official" = the official FLIP code (HeegerGao/FLIP: config/libero_10/*,
     # liv/cfgs/*, scripts/hill_climbing.py), "ours" = chosen here. Where the paper is silent and our choice

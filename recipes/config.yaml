@@ -8,3 +8,7 @@ stages: [collect, annotate, train_autoencoder, train_action, train_dynamics, tra
 # opt-in stages, run only when named: stages=[train_ladder_policies,ladder] trains one policy per variant the
 # ladder.rows need (run_dir/policy_<variant>) and evaluates the acting ladder (run_dir/ladder/ladder.md)
 optional_stages: [train_ladder_policies, ladder]
+# the stages a preset runs when stages= is not given (other presets: `stages` above)
+preset_stages:
+  ladder_task5: [collect, annotate, train_autoencoder, train_action, train_dynamics, train_value,
+    train_ladder_policies, evaluate_modules, ladder, report]

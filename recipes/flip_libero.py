@@ -133,12 +133,14 @@ def stage_evaluate_modules(run: Run) -> dict[str, Any]:
     """Offline metrics of each trained module on held-out episodes (ADE/LTDR, PSNR/SSIM, value curves)."""
     import importlib
 
+    # the run's policy, else the acting ladder's (policy_<variant>/); neither: "policy", which names it missing
+    policies = [d.name for d in (run.module_dir("policy"), *sorted(run.dir.glob("policy_*"))) if d.is_dir()]
     out = {}
-    for name in ("action", "dynamics", "value", "policy"):
-        trainer = importlib.import_module(f"flip_rl.trainers.{name}")
+    for name in ("action", "dynamics", "value", *(policies or ["policy"])):
+        trainer = importlib.import_module(f"flip_rl.trainers.{name.split('_')[0]}")
         mdir = run.module_dir(name)
         out[name] = _plain(trainer.evaluate(run.cfg, str(run.store), str(mdir / "ckpt"), out_dir=str(mdir)))
-    a, d, v, p = out["action"], out["dynamics"], out["value"], out["policy"]
+    a, d, v, p = out["action"], out["dynamics"], out["value"], out[(policies or ["policy"])[0]]
     made = (
         f"held-out metrics: action ADE {a.get('ade_moving', float('nan')):.2f} px (moving points), "
         f"dynamics PSNR {d.get('psnr_mean', float('nan')):.2f} dB (copy-last {d.get('copy_psnr_mean', float('nan')):.2f}), "
@@ -277,7 +279,7 @@ KNOWN_STAGES = [*ALL_STAGES, *OPTIONAL_STAGES]
 def parse_args(argv: list[str]) -> tuple[FlipConfig, list[str]]:
     """``preset=``, ``stages=[...]`` and config overrides → (config, stages). Bad input raises InputError."""
     recipe = OmegaConf.load(RECIPE_CONFIG)
-    preset, stages, overrides = recipe.preset, list(recipe.stages), []
+    preset, stages, overrides = recipe.preset, None, []
     for arg in argv:
         if "=" not in arg:
             raise InputError(f"argument {arg!r} is not of the form key=value (e.g. preset=paper)")
@@ -288,6 +290,8 @@ def parse_args(argv: list[str]) -> tuple[FlipConfig, list[str]]:
             stages = list(OmegaConf.from_dotlist([f"s={value}"]).s)
         else:
             overrides.append(arg)
+    if stages is None:  # the preset's own stages, else the recipe's
+        stages = list(recipe.get("preset_stages", {}).get(preset, recipe.stages))
     cfg = load_config(preset, overrides)
     if preset != "tiny" and not any(o.startswith("run_dir=") for o in overrides):
         cfg.run_dir = f"runs/{preset}"

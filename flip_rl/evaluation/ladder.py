@@ -39,6 +39,7 @@ from flip_rl.evaluation.ladder_rows import LADDER_ROWS, LadderRow, get_row, orde
 from flip_rl.evaluation.ladder_table import ladder_markdown, ladder_summary
 from flip_rl.evaluation.policy_diagnostics import demo_init_state_id
 from flip_rl.io import write_text_atomic
+from flip_rl.trainers.policy import labelled_episodes
 
 __all__ = [
     "LADDER_ROWS",
@@ -90,13 +91,22 @@ def policy_ckpt(run_dir: str | Path, row: LadderRow) -> Path:
     return ckpt
 
 
-def train_init_state_ids(store: Any, suite: str, tasks: Sequence[int]) -> dict[int, list[int]]:
+def train_init_state_ids(
+    store: Any, suite: str, tasks: Sequence[int], labelled_per_task: int = 0
+) -> dict[int, list[int]]:
     """Per task of ``tasks``, the init states its ``train``-split demos in ``store`` started from (in episode
     order, once each): LIBERO fixed ids 0-49 or random placements (ids >= 1,000,000), read from each demo's
-    HDF5 attributes (:func:`~flip_rl.evaluation.policy_diagnostics.demo_init_state_id`)."""
+    HDF5 attributes (:func:`~flip_rl.evaluation.policy_diagnostics.demo_init_state_id`). With
+    ``labelled_per_task`` = N > 0, only the demos whose actions trained the policy
+    (``policy.labelled_episodes_per_task``: :func:`~flip_rl.trainers.policy.labelled_episodes`)."""
     out: dict[int, list[int]] = {int(t): [] for t in tasks}
     episodes = store.episodes
-    for eid in store.episode_ids("train"):
+    ids = list(store.episode_ids("train"))
+    if labelled_per_task:
+        labelled = labelled_episodes(store, labelled_per_task) or {}
+        keep = {int(i) for task_ids in labelled.values() for i in task_ids}
+        ids = [eid for eid in ids if int(eid) in keep]
+    for eid in ids:
         info = episodes[eid]
         if info.get("task_id") is None or info.get("suite") is None:
             raise InputError(f"store episode {eid} records no suite / task_id; cannot tell its LIBERO task")
@@ -112,12 +122,15 @@ def row_init_state_ids(
     cfg: FlipConfig, row: LadderRow, store: Any | Callable[[], Any]
 ) -> dict[int, list[int]] | None:
     """The init states of ``row`` per task: None for ``eval`` rows (the closed loop's, from
-    ``eval.init_state_offset``), the training demos' (:func:`train_init_state_ids`) for ``train`` rows.
+    ``eval.init_state_offset``), the policy's training demos' (:func:`train_init_state_ids`: those whose
+    actions it trained on, ``policy.labelled_episodes_per_task``) for ``train`` rows.
     ``store``: a ClipStore, or a callable opening one (called for ``train`` rows only)."""
     if row.init_states == "eval":
         return None
     store = store() if callable(store) else store
-    return train_init_state_ids(store, cfg.env.suite, cfg.env.tasks)
+    return train_init_state_ids(
+        store, cfg.env.suite, cfg.env.tasks, labelled_per_task=int(cfg.policy.labelled_episodes_per_task)
+    )
 
 
 def check_oracle_tasks(

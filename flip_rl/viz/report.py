@@ -38,7 +38,8 @@ def plot_training_curves(run_dir: Path, out: Path) -> Path | None:
     import matplotlib.pyplot as plt
 
     panels = []
-    for module in MODULES:
+    ladder_policies = sorted(d.name for d in run_dir.glob("policy_*") if d.is_dir())  # the acting ladder's
+    for module in (*MODULES, *ladder_policies):
         logs = run_dir / module / "logs"
         if logs.exists():
             curves = {k: v for k, v in read_scalar_logs(logs).items() if k.endswith("train/loss")}

@@ -23,6 +23,7 @@ from flip_rl.evaluation.ladder import (
     get_row,
     ordered_rows,
     row_config,
+    row_init_state_ids,
     row_variants,
     run_ladder,
     train_init_state_ids,
@@ -117,6 +118,21 @@ def test_train_rows_start_from_the_training_demos_init_states(tmp_path):
         ],
     )
     assert train_init_state_ids(store, "fake", [0, 1]) == {0: [7, 1], 1: [R + 5]}
+
+
+def test_train_rows_with_few_labelled_demos_start_from_those_demos_only(tmp_path):
+    """policy.labelled_episodes_per_task = N: the policy trained on the actions of the first N training demos
+    of each task (by episode id), so train-state dp starts from theirs, not from the other demos'."""
+    store = FakeStore(
+        tmp_path / "demos.hdf5",
+        [("fake", 0, R + 3, "train"), ("fake", 0, R + 1, "train"), ("fake", 0, R + 2, "train")],
+    )
+    assert train_init_state_ids(store, "fake", [0], labelled_per_task=2) == {0: [R + 3, R + 1]}
+    cfg = _cfg()
+    cfg.env.tasks, cfg.policy.labelled_episodes_per_task = [0], 1
+    assert row_init_state_ids(cfg, get_row("train_state_dp"), store) == {0: [R + 3]}
+    with pytest.raises(InputError, match="has 3 action-labelled"):
+        train_init_state_ids(store, "fake", [0], labelled_per_task=4)
 
 
 def test_the_train_row_runs_those_states_and_refuses_more_episodes_than_it_has(tmp_path):

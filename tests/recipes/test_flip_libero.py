@@ -310,3 +310,18 @@ def test_the_ladder_stages_are_opt_in(tmp_path, capsys):
     assert recipe.main([f"run_dir={run_dir}", "stages=[ladder]", "ladder.rows=[flip_x]"]) == 2
     err = capsys.readouterr().err
     assert "unknown ladder row 'flip_x'" in err and len(err.strip().splitlines()) == 1, err
+
+
+def test_the_ladder_preset_runs_its_own_stages(tmp_path):
+    """preset=ladder_task5 without stages= runs every stage up to the ladder and the report; stages= still
+    overrides; the preset keeps demos (random placements) apart from the evaluated fixed states."""
+    recipe = _load_recipe()
+    cfg, stages = recipe.parse_args(["preset=ladder_task5", f"run_dir={tmp_path / 'run'}"])
+    assert "train_ladder_policies" in stages and "ladder" in stages and stages[-1] == "report"
+    assert stages.index("train_ladder_policies") < stages.index("ladder")
+    assert "eval" not in stages and "train_policy" not in stages  # the ladder's rows are its evaluation
+    assert set(stages) <= set(recipe.KNOWN_STAGES)
+    assert cfg.env.tasks == [5] and cfg.collect.placements == "random" and cfg.eval.init_state_offset == 0
+    assert cfg.ladder.episodes_per_task >= 20
+    _, named = recipe.parse_args(["preset=ladder_task5", "stages=[collect]"])
+    assert named == ["collect"]
