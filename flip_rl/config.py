@@ -246,6 +246,10 @@ class DynamicsConfig:
     learn_sigma: bool = False  # DiT's learned (interpolated) variance, trained with the VLB term
     # diffuse future latents minus the last history latent ("copy + change"); the sampler adds it back
     residual: bool = False
+    # the last history latent warped by the conditioning flow to each future frame (modules/flow_warp.py):
+    # none | condition (extra input channels of the future frames) | residual (also the base: the diffused
+    # variable is the future minus the warped latents; excludes residual=true). flip / sc variants only
+    flow_warp: str = "none"
     # diffusion
     num_train_timesteps: int = 1000
     beta_schedule: str = "squaredcos_cap_v2"

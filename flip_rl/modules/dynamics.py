@@ -14,6 +14,14 @@ Network (:class:`VideoDiT`, latent space):
     output   AdaLN-Zero final layer on the future tokens only: the history is never noised, never
              denoised and never in the loss.
 
+Flow warp (``DynamicsConfig.flow_warp``, :mod:`flip_rl.modules.flow_warp`): the last history latent,
+warped by the conditioning flow to each of the L future frames, is ``condition``: C extra input channels
+of the future frames' patch embedding (zeros on the history frames), or ``residual``: that too, and the
+base of the diffused variable (future latents minus the warped latents; :meth:`VideoGenerator.finish_sample`
+adds it back). Future frame t+j reads flow step j; the last one (t+L, past the flow) extrapolates the last
+step's motion. Without flow (classifier-free guidance's unconditional branch, dropped training rows) the
+warp is the unwarped last latent.
+
 Variants (``DynamicsConfig.variant``): ``flip`` (ours); ``sc`` (the flow tokens mean-pooled and added to
 the AdaLN conditioning vector, no cross-attention: FLIP's Ours-SC); ``noflow`` (history + language only).
 
@@ -68,12 +76,17 @@ from flip_rl.modules.blocks import (
     with_keys,
 )
 from flip_rl.modules.checks import check_finite, check_pixels
+from flip_rl.modules.flow_warp import warp_by_tracks
 from flip_rl.modules.pretrained import Pretrained, network_section
 
 IN_KEYS = (HISTORY_PIXELS, FLOW_POINTS, FLOW_VISIBLE, LANGUAGE_EMBEDDING)
 OUT_KEYS = (PRED_FUTURE_PIXELS, PRED_FUTURE_LATENTS)
 VARIANTS = ("flip", "sc", "noflow")
 SAMPLERS = ("ddim", "dpmsolver", "ddpm")  # ddpm: ancestral (the official FLIP planner's, 500 steps)
+FLOW_WARPS = ("none", "condition", "residual")
+# network fields added after checkpoints were first written, with the value those checkpoints were built
+# with: an older checkpoint rebuilds the network it holds, whatever today's defaults are
+LEGACY_NETWORK_FIELDS = {"flow_warp": "none"}
 Scheduler = DDIMScheduler | DPMSolverMultistepScheduler | DDPMScheduler
 
 
@@ -125,6 +138,15 @@ def _scheduler_step(
     return prev.transpose(1, 2)
 
 
+def future_frame_tracks(points: torch.Tensor, visible: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Tracks of frames t .. t+L-1 (N×L×K×2, N×L×K) → tracks of frames t .. t+L (N×(L+1)×K×2, N×(L+1)×K):
+    step L extrapolates the last step's motion (visible where both of its steps are); with L = 1, no motion."""
+    prev = points[:, -2] if points.shape[1] > 1 else points[:, -1]
+    seen = visible[:, -2] if points.shape[1] > 1 else visible[:, -1]
+    last = 2 * points[:, -1] - prev
+    return torch.cat([points, last[:, None]], 1), torch.cat([visible, (visible[:, -1] & seen)[:, None]], 1)
+
+
 class FlowTokenizer(nn.Module):
     """One token per query point: tracks N×L×K×2 (pixels) + visibility N×L×K → tokens N×K×D.
 
@@ -158,6 +180,7 @@ class VideoDiT(nn.Module):
 
     ``C_out`` is C, or 2C with ``learn_sigma`` (the second half parameterises the variance as in DiT).
     ``drop_cond`` (N bool) replaces flow and language by learned null conditions (classifier-free guidance).
+    With ``flow_warp`` the future frames also read ``warped`` N×L×C×h×w (default :meth:`warp_last_frame`).
     """
 
     def __init__(
@@ -176,6 +199,16 @@ class VideoDiT(nn.Module):
         p = cfg.patch_size
         if h % p or w % p:
             raise InputError(f"dynamics.patch_size={p} must divide the latent size {h}×{w}")
+        if cfg.flow_warp not in FLOW_WARPS:
+            raise InputError(f"dynamics.flow_warp={cfg.flow_warp!r}; expected one of {FLOW_WARPS}")
+        if cfg.flow_warp != "none" and cfg.variant == "noflow":
+            raise InputError(
+                f"dynamics.flow_warp={cfg.flow_warp!r} needs the flow: not with variant 'noflow'"
+            )
+        if cfg.flow_warp == "residual" and cfg.residual:
+            raise InputError(
+                "dynamics.flow_warp='residual' diffuses the residual over the warped latents: set residual=false"
+            )
         if cfg.depth < 2 or cfg.depth % 2:
             raise InputError(f"dynamics.depth={cfg.depth}: expected an even number >= 2 (spatial + temporal)")
         d = cfg.hidden
@@ -185,8 +218,10 @@ class VideoDiT(nn.Module):
         self.horizon = horizon
         self.patch_size = p
         self.learn_sigma = cfg.learn_sigma
+        self.flow_warp = cfg.flow_warp
+        self.image_size = image_size
         self.grid = (h // p, w // p)
-        self.patch = PatchEmbed(c, d, p)
+        self.patch = PatchEmbed(c if cfg.flow_warp == "none" else 2 * c, d, p)
         self.register_buffer("pos_space", sincos_embed_2d(*self.grid, d), persistent=False)
         self.register_buffer(
             "pos_time", sincos_embed_1d(torch.arange(history + horizon), d), persistent=False
@@ -245,6 +280,22 @@ class VideoDiT(nn.Module):
                 c = c + self.flow_to_cond(pooled)
         return c, context, mask
 
+    def warp_last_frame(
+        self,
+        history: torch.Tensor,
+        points: torch.Tensor,
+        visible: torch.Tensor,
+        drop_cond: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """The last of the history latents N×h×C×h'×w' warped by tracks N×L×K×2 (pixels) / N×L×K to each of
+        the L future frames → N×L×C×h'×w'; the rows of ``drop_cond`` (N bool) get the unwarped last latent."""
+        last = history[:, -1].float()
+        points, visible = future_frame_tracks(points.float(), visible)
+        warped = warp_by_tracks(last, points, visible, self.image_size)[:, 1:]
+        if drop_cond is not None:
+            warped = torch.where(drop_cond[:, None, None, None, None], last[:, None], warped)
+        return warped
+
     def forward(
         self,
         noisy: torch.Tensor,
@@ -255,6 +306,7 @@ class VideoDiT(nn.Module):
         points: torch.Tensor | None = None,
         visible: torch.Tensor | None = None,
         drop_cond: torch.Tensor | None = None,
+        warped: torch.Tensor | None = None,
     ) -> torch.Tensor:
         n, length = noisy.shape[:2]
         h = history.shape[1]
@@ -263,7 +315,15 @@ class VideoDiT(nn.Module):
                 f"VideoDiT: got {h} history and {length} future frames; built for {self.history} and {self.horizon}"
             )
         c, context, mask = self.condition(timesteps, language, view, points, visible, drop_cond)
-        frames = torch.cat([history.to(noisy.dtype), noisy], dim=1)  # N×T×C×h×w
+        history = history.to(noisy.dtype)
+        if self.flow_warp != "none":
+            if points is None or visible is None:
+                raise InputError(f"dynamics.flow_warp={self.flow_warp!r} needs flow points and visibility")
+            if warped is None:
+                warped = self.warp_last_frame(history, points, visible, drop_cond)
+            noisy = torch.cat([noisy, warped.to(noisy.dtype)], dim=2)  # the warp: C more channels
+            history = torch.cat([history, torch.zeros_like(history)], dim=2)
+        frames = torch.cat([history, noisy], dim=1)  # N×T×C'×h×w
         t_total = h + length
         x = self.patch(frames.flatten(0, 1))  # (N·T)×P×D
         p_tokens, d = x.shape[1:]
@@ -366,25 +426,78 @@ class VideoGenerator(nn.Module):
         return torch.arange(self.views, device=device).repeat(batch)
 
     # -- sampling ----------------------------------------------------------------------------------
+    def diffusion_base(self, history: torch.Tensor, warped: torch.Tensor | None) -> torch.Tensor | None:
+        """What the diffused variable is the residual over (views folded): the warped latents ``warped``
+        N×L×C×h×w with ``flow_warp="residual"``, the last history latent N×1×C×h×w with ``residual``, else None."""
+        if self.cfg.flow_warp == "residual":
+            if warped is None:
+                raise InputError("dynamics.flow_warp='residual': the base needs the warped latents")
+            return warped
+        return history[:, -1:] if self.cfg.residual else None
+
     def _denoise(
-        self, x, t, hist, lang, view, points, visible, guidance_scale: float, with_variance: bool = False
+        self,
+        x,
+        t,
+        hist,
+        lang,
+        view,
+        points,
+        visible,
+        guidance_scale: float,
+        with_variance: bool = False,
+        warped: torch.Tensor | None = None,
+        alpha_bar: torch.Tensor | None = None,
     ) -> torch.Tensor:
         """Denoiser output at timestep ``t`` for N×L×C×h×w ``x``: the (guided) mean part N×L×C×h×w, or
-        with ``with_variance`` the mean ++ the conditional variance channels N×L×C_out×h×w."""
+        with ``with_variance`` the mean ++ the conditional variance channels N×L×C_out×h×w.
+
+        ``warped``: the conditioning warp (:meth:`VideoDiT.warp_last_frame`). The guided unconditional branch
+        reads the unwarped last latent instead; with ``flow_warp="residual"`` its diffused variable is over
+        that base, so its input is moved there (``x + sqrt(alpha_bar) · (warped - last)``) and its output
+        back (``alpha_bar``: the scheduler's ᾱ at ``t``)."""
         n, c = x.shape[0], self.latent_shape[0]
         ts = torch.full((n,), int(t), device=x.device, dtype=torch.long)
         if guidance_scale == 1.0:
-            out = self.denoiser(x, hist, ts, lang, view, points, visible)
+            out = self.denoiser(x, hist, ts, lang, view, points, visible, warped=warped)
         else:
             both = lambda z: None if z is None else torch.cat([z, z])  # noqa: E731
             drop = torch.cat([torch.zeros(n, dtype=torch.bool), torch.ones(n, dtype=torch.bool)]).to(x.device)
+            x_in, warp_in, shift = both(x), None, None
+            if warped is not None:
+                unwarped = hist[:, -1:].to(warped.dtype).expand_as(warped)
+                warp_in = torch.cat([warped, unwarped])
+                if self.cfg.flow_warp == "residual":
+                    shift = warped - unwarped  # conditional base - unconditional base
+                    x_in = torch.cat([x, x + alpha_bar.sqrt() * shift])
             out = self.denoiser(
-                both(x), both(hist), both(ts), both(lang), both(view), both(points), both(visible), drop
+                x_in,
+                both(hist),
+                both(ts),
+                both(lang),
+                both(view),
+                both(points),
+                both(visible),
+                drop,
+                warped=warp_in,
             )
             cond, uncond = out.chunk(2)
-            guided = uncond[:, :, :c] + guidance_scale * (cond[:, :, :c] - uncond[:, :, :c])
+            uncond = uncond[:, :, :c]
+            if shift is not None:
+                uncond = self._rebase_output(uncond, shift, alpha_bar)
+            guided = uncond + guidance_scale * (cond[:, :, :c] - uncond)
             out = torch.cat([guided, cond[:, :, c:]], dim=2) if with_variance else guided
         return out if with_variance else out[:, :, :c]
+
+    def _rebase_output(self, out: torch.Tensor, shift: torch.Tensor, alpha_bar: torch.Tensor) -> torch.Tensor:
+        """A denoiser output for the variable over one base → the output for the variable over a base
+        ``shift`` higher (the clean variable is ``shift`` lower, the noise the same)."""
+        kind = self.cfg.prediction_type
+        if kind == "epsilon":
+            return out
+        if kind == "v_prediction":  # v = sqrt(ᾱ) ε - sqrt(1 - ᾱ) x0
+            return out + (1 - alpha_bar).sqrt() * shift
+        return out - shift  # sample: x0
 
     @torch.no_grad()
     def sample_latents(
@@ -413,8 +526,12 @@ class VideoGenerator(nn.Module):
         view = self.view_index(b, device)
         pts = None if points is None else fold_views(points, time_dim=False)
         vis = None if visible is None else fold_views(visible, time_dim=False)
+        warped = None
+        if self.cfg.flow_warp != "none":  # once per call: every step and both guidance branches read it
+            warped = self.denoiser.warp_last_frame(hist, pts, vis)
         scheduler = make_sampling_scheduler(self.cfg, sampler)
         scheduler.set_timesteps(num_inference_steps, device=device)
+        alphas_cumprod = scheduler.alphas_cumprod.to(device)
         learned = scheduler.config.get("variance_type") == "learned_range"  # DDPM reads the variance
         noise = randn_tensor((b, self.views, self.horizon, c, lh, lw), generator=generator, device=device)
         x = noise.reshape(b * self.views, self.horizon, c, lh, lw) * scheduler.init_noise_sigma
@@ -422,14 +539,20 @@ class VideoGenerator(nn.Module):
             generator = [g for g in generator for _ in range(self.views)]  # one per folded row
         for t in scheduler.timesteps:
             model_in = scheduler.scale_model_input(x, t)
-            out = self._denoise(model_in, t, hist, lang, view, pts, vis, guidance_scale, learned)
+            out = self._denoise(
+                model_in, t, hist, lang, view, pts, vis, guidance_scale, learned, warped, alphas_cumprod[t]
+            )
             x = _scheduler_step(scheduler, out, t, x, generator)
-        return unfold_views(self.finish_sample(x, hist), self.views)
+        return unfold_views(self.finish_sample(x, hist, warped), self.views)
 
-    def finish_sample(self, x: torch.Tensor, history: torch.Tensor) -> torch.Tensor:
-        """Denoised diffusion variable (N×L×C×h×w, views folded) → future latents: adds the last history
-        latent back when ``cfg.residual`` (any sampler loop over :attr:`denoiser` must call this)."""
-        return x + history[:, -1:] if self.cfg.residual else x
+    def finish_sample(
+        self, x: torch.Tensor, history: torch.Tensor, warped: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Denoised diffusion variable (N×L×C×h×w, views folded) → future latents: adds the
+        :meth:`diffusion_base` back (any sampler loop over :attr:`denoiser` must call this; ``warped``: the
+        conditioning warp, needed with ``flow_warp="residual"``)."""
+        base = self.diffusion_base(history, warped)
+        return x if base is None else x + base
 
     def forward(
         self,
@@ -542,7 +665,7 @@ class FlowConditionedVideoDiT(Pretrained, TensorDictModule):
     @classmethod
     def build_pretrained(cls, config: dict[str, Any], source: Path) -> FlowConditionedVideoDiT:
         """An untrained module and autoencoder of the saved config (the autoencoder from its architecture)."""
-        dcfg = config_from_dict(DynamicsConfig, config["dynamics"])
+        dcfg = config_from_dict(DynamicsConfig, {**LEGACY_NETWORK_FIELDS, **config["dynamics"]})
         acfg = config_from_dict(AutoencoderConfig, config["autoencoder"])
         shapes = config["shapes"]
         ae = LatentAutoencoder(

@@ -2,8 +2,11 @@
 
 Per sample (views folded into the batch): the first L future frames are encoded to latents x0, a
 timestep t ~ U{0..T-1} and noise ε drawn, x_t = scheduler.add_noise(x0, ε, t); the history latents are
-passed clean. With ``residual`` the diffused x0 is the future latents minus the last history latent. The network predicts ε, v or x0 (``prediction_type``); ``loss_diffusion`` is the MSE to
-that target over the future latents only. With ``learn_sigma`` a DiT-style ``loss_vlb`` trains the
+passed clean. With ``residual`` the diffused x0 is the future latents minus the last history latent, with
+``flow_warp="residual"`` minus the last history latent warped by the flow (the network also reads that warp
+with ``flow_warp="condition"``; rows whose flow is dropped get the unwarped last latent, as both base and
+input). The network predicts ε, v or x0 (``prediction_type``); ``loss_diffusion`` is the MSE to that target
+over the future latents only. With ``learn_sigma`` a DiT-style ``loss_vlb`` trains the
 interpolated log-variance (the mean is stopped). Flow and language are dropped together with
 probability ``cond_drop_prob`` for classifier-free guidance. Sampling lives on the module
 (:meth:`flip_rl.modules.dynamics.FlowConditionedVideoDiT.generate`: DDIM / DPM-Solver on the mean, or
@@ -148,19 +151,10 @@ class DynamicsLoss(LossModule):
         b, views = hist.shape[0], g.views
         x0 = fold_views(fut)
         hist = fold_views(hist)
-        if self.cfg.residual:
-            x0 = x0 - hist[:, -1:]
         n = x0.shape[0]
         device = x0.device
         t = torch.randint(0, self.cfg.num_train_timesteps, (n,), device=device)
         noise = torch.randn_like(x0)
-        x_t = self.noise_scheduler.add_noise(x0, noise, t)
-        if self.cfg.prediction_type == "epsilon":
-            target = noise
-        elif self.cfg.prediction_type == "v_prediction":
-            target = self.noise_scheduler.get_velocity(x0, noise, t)
-        else:
-            target = x0
         lang = tensordict.get(keys.language).float().repeat_interleave(views, dim=0)
         points = visible = None
         if g.denoiser.flow is not None:
@@ -169,7 +163,20 @@ class DynamicsLoss(LossModule):
         drop = None
         if self.training and self.cfg.cond_drop_prob > 0:
             drop = torch.rand(n, device=device) < self.cfg.cond_drop_prob
-        out = g.denoiser(x_t, hist, t, lang, g.view_index(b, device), points, visible, drop)
+        warped = None
+        if g.denoiser.flow_warp != "none":
+            warped = g.denoiser.warp_last_frame(hist, points, visible, drop)
+        base = g.diffusion_base(hist, warped)
+        if base is not None:
+            x0 = x0 - base
+        x_t = self.noise_scheduler.add_noise(x0, noise, t)
+        if self.cfg.prediction_type == "epsilon":
+            target = noise
+        elif self.cfg.prediction_type == "v_prediction":
+            target = self.noise_scheduler.get_velocity(x0, noise, t)
+        else:
+            target = x0
+        out = g.denoiser(x_t, hist, t, lang, g.view_index(b, device), points, visible, drop, warped=warped)
         c = x0.shape[2]
         mean_out = out[:, :, :c]
         losses = {"loss_diffusion": ((mean_out - target) ** 2).mean(), "t_mean": t.float().mean()}
