@@ -449,3 +449,177 @@ def test_denoiser_state_dict_keys_unchanged_and_a_saved_state_loads_to_the_same_
         assert torch.allclose(
             fresh.denoiser(*inputs), _per_frame_context_forward(m.denoiser, *inputs), atol=1e-5
         )
+
+
+# -- flow_warp ---------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("flow_warp", ["condition", "residual"])
+def test_flow_warp_forward_and_sample_shapes(flow_warp):
+    m = make(flow_warp=flow_warp)
+    randomise(m)
+    d = m.denoiser
+    assert d.patch.proj.in_channels == 2 * 4 and make().denoiser.patch.proj.in_channels == 4
+    td = sample()
+    hist = fold_views(m.encode_history(td))
+    pts = fold_views(td[FLOW_POINTS], time_dim=False)
+    vis = fold_views(td["flow", "visible"], time_dim=False)
+    warped = d.warp_last_frame(hist, pts, vis)
+    assert warped.shape == (3 * V, L, 4, 16, 16)
+    args = (torch.randn(3 * V, L, 4, 16, 16), hist, torch.full((3 * V,), 500))
+    args += (td["language_embedding"].repeat_interleave(V, 0), torch.arange(V).repeat(3), pts, vis)
+    out = d(*args)
+    assert out.shape == (3 * V, L, 4, 16, 16)
+    assert torch.equal(out, d(*args, warped=warped))  # the default warp is warp_last_frame's
+    out = m.generate(sample(), 2, generator=[torch.Generator().manual_seed(i) for i in range(3)])
+    assert out[PRED_FUTURE_LATENTS].shape == (3, L, V, 4, 16, 16)
+    assert out[PRED_FUTURE_PIXELS].shape == (3, L, V, 3, S, S)
+
+
+def test_flow_warp_dropped_rows_read_the_unwarped_last_latent():
+    m = make(flow_warp="condition")
+    td = sample()
+    hist = fold_views(m.encode_history(td))
+    pts = fold_views(td[FLOW_POINTS], time_dim=False)
+    vis = fold_views(td["flow", "visible"], time_dim=False)
+    drop = torch.tensor([True, False] * 3)
+    warped = m.denoiser.warp_last_frame(hist, pts, vis, drop)
+    assert torch.equal(warped[drop], hist[drop][:, -1:].expand(-1, L, -1, -1, -1))
+    assert torch.equal(warped[~drop], m.denoiser.warp_last_frame(hist, pts, vis)[~drop])
+
+
+def test_flow_warp_rejects_bad_settings():
+    with pytest.raises(InputError, match="flow_warp"):
+        make(flow_warp="forward")
+    with pytest.raises(InputError, match="noflow"):
+        make("noflow", flow_warp="condition")
+    with pytest.raises(InputError, match="residual=false"):
+        make(flow_warp="residual", residual=True)
+
+
+def shifted_clip(b: int = 2, size: int = 16, length: int = L):
+    """A textured frame moving right by 1 px/frame in view 0 and down by 2 px/frame in view 1 (edges
+    replicated), with exact tracks of a 4×4 grid: B×H×V history, B×L×V future pixels, B×V×L×K flows."""
+    g = torch.Generator().manual_seed(0)
+    coarse = torch.randint(0, 256, (b, 1, 3, 4, 4), generator=g).float()
+    base = torch.nn.functional.interpolate(coarse.flatten(0, 1), size=(size, size), mode="bilinear")
+    base = base.view(b, 3, size, size)
+    idx = torch.arange(size)
+    moves = torch.tensor([[1.0, 0.0], [0.0, 2.0]])  # per view (u, v) px / frame
+
+    def frame(step: int, view: int) -> torch.Tensor:  # the last history frame moved by `step` frames
+        du, dv = (moves[view] * step).long().tolist()
+        cols, rows = (idx - du).clamp(0, size - 1), (idx - dv).clamp(0, size - 1)
+        return base[:, :, rows][:, :, :, cols]
+
+    to_u8 = lambda x: x.round().clamp(0, 255).to(torch.uint8)  # noqa: E731
+    history = torch.stack([torch.stack([frame(s, v) for v in range(V)], 1) for s in range(1 - H, 1)], 1)
+    future = torch.stack([torch.stack([frame(s, v) for v in range(V)], 1) for s in range(1, length + 1)], 1)
+    grid = torch.stack(torch.meshgrid(torch.arange(4.0), torch.arange(4.0), indexing="xy"), -1)
+    grid = (grid.reshape(16, 2) + 0.5) * (size / 4)
+    steps = torch.arange(length, dtype=torch.float32)
+    points = grid[None, None] + steps[None, :, None, None] * moves[:, None, None, :]  # V×L×K×2
+    points = points[None].expand(b, -1, -1, -1, -1).clone()
+    visible = torch.ones(points.shape[:-1], dtype=torch.bool)
+    return to_u8(history), to_u8(future), points, visible
+
+
+@pytest.mark.parametrize("views_flow", ["own", "swapped"])
+def test_a_residual_model_at_initialisation_predicts_a_flow_shifted_future(views_flow):
+    """The future is the last history frame moved by the flow (each view its own): before any training
+    (AdaLN-Zero output 0, x0-prediction) the ``residual`` warp model's sample is that future, far closer than
+    the ``none`` model's or the copy of the last frame; each view is warped by its own view's flow only."""
+    from tensordict import TensorDict
+
+    size = 16
+    history, future, points, visible = shifted_clip(size=size)
+    if views_flow == "swapped":
+        points = points.flip(1)
+    ae = LatentAutoencoder(AutoencoderConfig(kind="pixel"), size)
+    errors = {}
+    for flow_warp in ("none", "residual"):
+        torch.manual_seed(0)
+        cfg = DynamicsConfig(
+            hidden=32, depth=2, heads=2, patch_size=4, prediction_type="sample", flow_warp=flow_warp
+        )
+        m = FlowConditionedVideoDiT(cfg, ae, image_size=size, views=V, history=H, horizon=L, embedding_dim=E)
+        td = TensorDict(
+            {
+                HISTORY_PIXELS: history,
+                FLOW_POINTS: points,
+                ("flow", "visible"): visible,
+                "language_embedding": torch.randn(2, E),
+            },
+            batch_size=[2],
+        )
+        pred = m.generate_latents(td, 3, generator=[torch.Generator().manual_seed(i) for i in range(2)])
+        errors[flow_warp] = float(((pred - ae.encode_frames(future)) ** 2).mean())
+    last = ae.encode_frames(history[:, -1:]).expand(-1, L, -1, -1, -1, -1)
+    copy = float(((last - ae.encode_frames(future)) ** 2).mean())
+    if views_flow == "own":
+        assert errors["residual"] < 1e-6 and errors["none"] > 0.1 and copy > 0.05, (errors, copy)
+    else:  # the other view's motion: no better than copying
+        assert errors["residual"] > 0.5 * copy, (errors, copy)
+
+
+def force_clean_residual(module: FlowConditionedVideoDiT, future: torch.Tensor) -> None:
+    """Make the denoiser predict (in its prediction type) the future latents ``future`` N×L×C×h×w (views
+    folded) as the residual over the warp it reads: the base of its branch (conditional or not)."""
+    a_bar = make_sampling_scheduler(module.generator.cfg, "ddpm").alphas_cumprod
+    kind = module.generator.cfg.prediction_type
+
+    def forward(noisy, history, timesteps, *args, warped=None, **kwargs):
+        a = a_bar[timesteps].view(-1, 1, 1, 1, 1)
+        x0 = future.repeat(noisy.shape[0] // future.shape[0], 1, 1, 1, 1) - warped
+        eps = (noisy - a.sqrt() * x0) / (1 - a).sqrt()
+        out = {"epsilon": eps, "sample": x0, "v_prediction": a.sqrt() * eps - (1 - a).sqrt() * x0}[kind]
+        if module.denoiser.learn_sigma:
+            out = torch.cat([out, torch.full_like(out, -1.0)], dim=2)
+        return out
+
+    module.denoiser.forward = forward
+
+
+@pytest.mark.parametrize("prediction_type", ["epsilon", "v_prediction", "sample"])
+@pytest.mark.parametrize("sampler", SAMPLERS)
+def test_every_sampler_and_guidance_return_the_future_of_a_residual_warp_model(sampler, prediction_type):
+    """Each guidance branch predicts the same future over its own base (the warped latents, or without the
+    flow the unwarped last latent): every sampler returns that future at any guidance scale, so the
+    unconditional branch is moved to and from the conditional base exactly."""
+    m = make(flow_warp="residual", learn_sigma=sampler == "ddpm", prediction_type=prediction_type)
+    td = sample()
+    target = latents(m)
+    force_clean_residual(m, fold_views(target))
+    for scale in (1.0, 3.0):
+        gens = [torch.Generator().manual_seed(i) for i in range(3)]
+        out = m.generate(td.clone(), 4, generator=gens, guidance_scale=scale, sampler=sampler)
+        assert torch.allclose(out[PRED_FUTURE_LATENTS], target, atol=1e-4), (scale, sampler)
+
+
+@pytest.mark.parametrize("flow_warp", ["condition", "residual"])
+def test_flow_warp_survives_save_and_load(flow_warp, tmp_path):
+    m = make(flow_warp=flow_warp)
+    randomise(m)
+    m.save_pretrained(tmp_path / "dyn")
+    loaded = FlowConditionedVideoDiT.from_pretrained(tmp_path / "dyn")
+    assert loaded.generator.cfg.flow_warp == flow_warp
+    assert loaded.pretrained_config()["dynamics"]["flow_warp"] == flow_warp
+    gens = lambda: [torch.Generator().manual_seed(i) for i in range(3)]  # noqa: E731
+    a = m.eval().generate_latents(sample(), 2, generator=gens())
+    assert torch.allclose(loaded.generate_latents(sample(), 2, generator=gens()), a, atol=1e-6)
+
+
+def test_a_record_written_before_flow_warp_loads_as_none(tmp_path):
+    import json
+
+    m = make()
+    randomise(m)
+    m.save_pretrained(tmp_path / "old")
+    file = tmp_path / "old" / "config.json"
+    doc = json.loads(file.read_text())
+    del doc["config"]["dynamics"]["flow_warp"]
+    file.write_text(json.dumps(doc))
+    loaded = FlowConditionedVideoDiT.from_pretrained(tmp_path / "old")
+    assert loaded.generator.cfg.flow_warp == "none" and loaded.denoiser.patch.proj.in_channels == 4
+    record = {**m.pretrained_config(), "dynamics": doc["config"]["dynamics"]}
+    assert FlowConditionedVideoDiT.build_pretrained(record, tmp_path).generator.cfg.flow_warp == "none"

@@ -122,3 +122,40 @@ def test_residual_target_is_the_change_from_the_last_history_frame():
     from flip_rl.modules.dynamics import fold_views
 
     assert torch.allclose(seen[0], fold_views(fut) - fold_views(hist)[:, -1:], atol=1e-6)
+
+
+@pytest.mark.parametrize("flow_warp", ["condition", "residual"])
+def test_flow_warp_gradients_reach_the_patch_embeddings_warp_channels(flow_warp):
+    m, loss = make(flow_warp=flow_warp)
+    with torch.no_grad():  # off AdaLN-Zero's zero output, so the gradient reaches the input layer
+        for name, p in m.denoiser.named_parameters():
+            if "ada" in name or "final.linear" in name:
+                p.normal_(0, 0.05, generator=torch.Generator().manual_seed(1))
+    loss(sample())["loss_diffusion"].backward()
+    grad = m.denoiser.patch.proj.weight.grad
+    assert grad.shape[1] == 8 and grad[:, 4:].abs().sum() > 0 and grad[:, :4].abs().sum() > 0
+
+
+def test_flow_warp_residual_target_is_the_change_from_the_warped_last_frame():
+    from flip_rl.modules.dynamics import fold_views
+
+    m, loss = make(flow_warp="residual", cond_drop_prob=0.5)
+    td = sample()
+    g = m.generator
+    seen, drops = [], []
+    orig = loss.noise_scheduler.add_noise
+    loss.noise_scheduler.add_noise = lambda x, n, t: seen.append(x.clone()) or orig(x, n, t)
+    orig_forward = m.denoiser.forward
+    m.denoiser.forward = lambda *a, **kw: drops.append(a[7]) or orig_forward(*a, **kw)
+    torch.manual_seed(2)
+    loss(td)
+    hist = fold_views(g.autoencoder.encode_frames(td["history", "pixels"]))
+    fut = fold_views(g.autoencoder.encode_frames(td[FUTURE_PIXELS][:, :L]))
+    pts = fold_views(td["flow", "points"], time_dim=False)
+    vis = fold_views(td["flow", "visible"], time_dim=False)
+    drop = drops[0]
+    assert drop.any() and not drop.all()  # (seeded) both kinds of rows
+    warped = m.denoiser.warp_last_frame(hist, pts, vis)
+    base = torch.where(drop[:, None, None, None, None], hist[:, -1:], warped)
+    assert torch.allclose(seen[0], fut - base, atol=1e-6)
+    assert not torch.allclose(seen[0], fut - hist[:, -1:], atol=1e-3)  # the flow moved something

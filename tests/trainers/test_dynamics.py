@@ -166,3 +166,19 @@ def test_missing_autoencoder_checkpoint_is_a_clear_error(store, tmp_path):
     cfg = load_config("tiny", OVERRIDES + [f"dynamics.autoencoder_ckpt={tmp_path / 'nope'}"])
     with pytest.raises(InputError, match="autoencoder_ckpt"):
         dyn_trainer.train(cfg, store, tmp_path / "run", progress=False)
+
+
+def test_a_flow_warp_model_trains_loads_and_resumes_only_with_its_warp(store, tmp_path):
+    from flip_rl.trainers.checkpoint import CheckpointError
+
+    cfg = load_config("tiny", OVERRIDES + ["dynamics.flow_warp=residual"])
+    run = tmp_path / "run" / "dynamics"
+    out = dyn_trainer.train(cfg, store, run, progress=False)
+    assert out["steps"] == 3 and "psnr_mean" in out["val"]
+    module = dyn_trainer.load_dynamics_module(run)
+    assert module.generator.cfg.flow_warp == "residual" and module.denoiser.patch.proj.in_channels == 8
+    td = module.generate(store.sample(2, split="val"), 2)
+    assert td[PRED_FUTURE_PIXELS].shape == (2, 4, 2, 3, 32, 32)
+    cfg = load_config("tiny", OVERRIDES + ["dynamics.train.steps=4"])  # flow_warp=none: another network
+    with pytest.raises(CheckpointError, match="flow_warp"):
+        dyn_trainer.train(cfg, store, run, progress=False)
