@@ -54,7 +54,7 @@ def main(argv: list[str] | None = None) -> int:
         "--variants",
         nargs="+",
         default=["flip", "sc", "noflow"],
-        help="rows: a variant, optionally with dynamics overrides of that row (flip@residual=false)",
+        help="rows: a variant, optionally with dynamics overrides of that row (flip@flow_warp=residual)",
     )
     p.add_argument("--ddim-steps", type=int, nargs="+", default=[5, 10, 25, 50])
     p.add_argument(
@@ -200,7 +200,7 @@ def main(argv: list[str] | None = None) -> int:
         f"reconstruction PSNR {ae_sum['val_psnr']:.2f} dB. DiT: d = {d.hidden}, {d.depth} blocks (spatial/temporal "
         f"alternating), {d.heads} heads, patch {d.patch_size}, {d.prediction_type}, {d.num_train_timesteps} train "
         f"timesteps ({d.beta_schedule}), {d.train.steps} steps × batch {d.train.batch_size} (× views), lr {d.train.lr}, "
-        f"EMA {d.train.ema_decay}, condition dropout {d.cond_drop_prob}, residual {d.residual} "
+        f"EMA {d.train.ema_decay}, condition dropout {d.cond_drop_prob}, residual {d.residual}, flow_warp {d.flow_warp} "
         "(rows with `@key=value` override those for that row).",
         "",
         f"## Quality on {batch.batch_size[0]} held-out clips (ground-truth flows, DDIM {steps0} steps, guidance 1)",
