@@ -40,7 +40,7 @@ def dense_displacement(
 
     ``size`` = (h, w) of the field, a grid over the whole frame; the displacements (x right, y down) are in
     cells of that grid (pixels scaled by w / image_size and h / image_size). ``bandwidth``: the kernel's
-    standard deviation in units of ``image_size / sqrt(K)``.
+    standard deviation in units of ``image_size / sqrt(K)``. Computed in float32, outside any autocast.
     """
     if points.dim() != 4 or points.shape[-1] != 2 or visible.shape != points.shape[:-1]:
         raise InputError(
@@ -49,9 +49,15 @@ def dense_displacement(
         )
     if bandwidth <= 0:
         raise InputError(f"dense_displacement: bandwidth={bandwidth}; expected > 0")
+    with torch.autocast(points.device.type, enabled=False):
+        return _dense_displacement(points.float(), visible, image_size, size, bandwidth)
+
+
+def _dense_displacement(
+    points: torch.Tensor, visible: torch.Tensor, image_size: int, size: tuple[int, int], bandwidth: float
+) -> torch.Tensor:
     n, length, k, _ = points.shape
     h, w = size
-    points = points.float()
     start = points[:, 0]  # N×K×2
     sigma = bandwidth * image_size / math.sqrt(k)
     # cell centres of the h×w grid in frame pixels
