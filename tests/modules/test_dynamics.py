@@ -454,9 +454,11 @@ def test_denoiser_state_dict_keys_unchanged_and_a_saved_state_loads_to_the_same_
 # -- flow_warp ---------------------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("flow_warp", ["condition", "residual"])
-def test_flow_warp_forward_and_sample_shapes(flow_warp):
-    m = make(flow_warp=flow_warp)
+@pytest.mark.parametrize(
+    "variant,flow_warp", [("flip", "condition"), ("flip", "residual"), ("sc", "residual")]
+)
+def test_flow_warp_forward_and_sample_shapes(variant, flow_warp):
+    m = make(variant, flow_warp=flow_warp)
     randomise(m)
     d = m.denoiser
     assert d.patch.proj.in_channels == 2 * 4 and make().denoiser.patch.proj.in_channels == 4

@@ -152,6 +152,30 @@ def test_every_sampler_imagines_future_latents_of_a_residual_learned_variance_mo
     assert out.shape == target.shape and torch.allclose(out, target, atol=1e-4)
 
 
+def test_a_flow_warp_dynamics_module_plans_with_one_history_encoding():
+    """A ``residual`` flow-warp DiT at initialisation (AdaLN-Zero output 0, x0-prediction) imagines each
+    candidate's last history latent warped by its own flow; the A candidates share one history encoding."""
+    dyn = tiny_dynamics(flow_warp="residual", prediction_type="sample")
+    wm = FlipWorldModel(
+        StandInAction(SHAPES["horizon"]), dyn, StandInValue(SHAPES["embedding_dim"]), num_inference_steps=2
+    )
+    hist, query, lang = _inputs(2)
+    flows = wm.propose(hist, query, lang, 3).flatten(0, 1)  # 6 candidates, 3 per history row
+    index = torch.arange(2).repeat_interleave(3)
+    encoded = []
+    orig = dyn.generator.encode_history
+    dyn.generator.encode_history = lambda pixels: encoded.append(pixels.shape[0]) or orig(pixels)
+    out = wm.imagine_latents(hist, flows, lang, history_index=index)
+    assert encoded == [2]
+    hist_latents = fold_views(orig(hist)[index])
+    pts = fold_views(flows, time_dim=False)
+    size = SHAPES["image_size"]
+    vis = fold_views(visible_from_flow(flows, size, size), time_dim=False)
+    warped = dyn.denoiser.warp_last_frame(hist_latents, pts, vis)
+    assert torch.allclose(fold_views(out), warped, atol=1e-5)
+    assert not torch.allclose(warped, hist_latents[:, -1:].expand_as(warped), atol=1e-3)  # the flows move
+
+
 def test_ddpm_is_the_dynamics_modules_sampler_and_seeded():
     dyn = tiny_dynamics(learn_sigma=True)
     for p in dyn.denoiser.final.parameters():  # off AdaLN-Zero's zero output
