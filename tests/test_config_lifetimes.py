@@ -55,6 +55,7 @@ def test_the_classification_of_known_fields() -> None:
     assert lifetime(PolicyConfig, "inference_steps") == "eval"
     assert lifetime(MODULE_CONFIGS["dynamics"], "num_inference_steps") == "eval"
     assert lifetime(MODULE_CONFIGS["dynamics"], "num_train_timesteps") == "net"
+    assert lifetime(MODULE_CONFIGS["dynamics"], "flow_warp") == "net"
     assert lifetime(MODULE_CONFIGS["value"], "pairing") == "loss"
     with pytest.raises(ConfigError, match="no field"):
         lifetime(ActionConfig, "nope")
