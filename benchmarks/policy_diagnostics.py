@@ -3,6 +3,11 @@ optionally closed loop from training demos' init states against their recorded e
 
     python benchmarks/policy_diagnostics.py --policy RUN/policy --store RUN/store
     python benchmarks/policy_diagnostics.py --policy RUN/policy --store RUN/store --follow 3   # + LIBERO
+    python benchmarks/policy_diagnostics.py --policy RUN/policy --store RUN/store --heldout RUN2/store
+
+``--heldout STORE2`` scores every episode of a second store (demos of the same task the policy never saw,
+e.g. ``python recipes/flip_libero.py run_dir=RUN2 stages=[collect,annotate] collect.placements=random
+collect.init_state_offset=100``) as the split ``heldout``. ``--policy`` may name one ``step_*`` checkpoint.
 
 Prints one line per split (normalised MSE of the executed part of each chunk, per action dimension, and
 gripper-command agreement), per split and ``--frames`` index the between-demo agreement (correlation /
@@ -36,6 +41,7 @@ def main(argv: list[str] | None = None) -> int:
         "--frames", type=int, nargs="+", default=[0, 20, 40], help="frame indices compared across demos"
     )
     p.add_argument("--threads", type=int, default=1)
+    p.add_argument("--heldout", default=None, help="a second store whose episodes are all held out")
     p.add_argument("--json", default=None, help="also write the figures here")
     args = p.parse_args(argv)
     torch.set_num_threads(args.threads)
@@ -49,23 +55,33 @@ def main(argv: list[str] | None = None) -> int:
     )
     names = ["x", "y", "z", "roll", "pitch", "yaw", "grip"]
     out: dict = {"policy": args.policy}
-    for split, ids in (
-        ("train", store.episode_ids("train")[: args.train_episodes]),
-        ("val", store.episode_ids("val")),
-    ):
+    stores = {"train": store, "val": store}
+    splits = [("train", store.episode_ids("train")[: args.train_episodes]), ("val", store.episode_ids("val"))]
+    if args.heldout:
+        stores["heldout"] = ClipStore.open(
+            args.heldout,
+            history=policy.dims.history,
+            future=policy.dims.plan_horizon,
+            action_horizon=policy.dims.action_horizon,
+        )
+        splits.append(("heldout", stores["heldout"].episode_ids()))
+    for split, ids in splits:
         if not ids:
             continue
-        r = open_loop_errors(policy, store, ids)
+        r = open_loop_errors(policy, stores[split], ids)
         out[split] = {k: v for k, v in r.items() if k != "per_episode"}
         dims = " ".join(f"{n} {v:.3f}" for n, v in zip(names, r["mse_per_dim"], strict=True))
         print(
             f"open loop {split:5s} ({len(ids)} demos, {r['frames']} frames): mse {r['mse']:.4f} | {dims} | "
             f"gripper agreement {r['gripper_agreement']:.3f}"
         )
-    for split, ids in (("train", store.episode_ids("train")), ("val", store.episode_ids("val"))):
+    everything = [("train", store.episode_ids("train")), ("val", store.episode_ids("val"))]
+    if args.heldout:
+        everything.append(("heldout", stores["heldout"].episode_ids()))
+    for split, ids in everything:
         if len(ids) < 3:
             continue
-        r = between_demo_agreement(policy, store, ids, frames=args.frames)
+        r = between_demo_agreement(policy, stores[split], ids, frames=args.frames)
         out.setdefault("between_demos", {})[split] = r
         for f, row in r["frames"].items():
             cells = " ".join(

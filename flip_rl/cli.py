@@ -25,6 +25,7 @@ _HANDLERS: dict[str, str] = {
     "finetune": "flip_rl.rollouts.finetune:cli_finetune",
     "recover": "flip_rl.rollouts.recovery:cli_recover",
     "verify": "flip_rl.data.store:cli_verify",
+    "export": "flip_rl.modules.export:cli_export",
 }
 
 
@@ -144,6 +145,13 @@ def build_parser() -> argparse.ArgumentParser:
         help="record checksums for episodes written before checksums existed (as their files are now)",
     )
     p.add_argument("--quiet", action="store_true", help="no progress bar")
+
+    # -- export -----------------------------------------------------------------------------------
+    p = sub.add_parser("export", help="a trained module's EMA weights as a pretrained directory")
+    p.add_argument("module", choices=["autoencoder", "action", "dynamics", "value", "policy"])
+    p.add_argument("--ckpt", required=True, help="the module's run dir, ckpt/ or step_* dir")
+    p.add_argument("--out", required=True, help="the pretrained directory to write")
+    p.add_argument("--dtype", default="float32", choices=["float32", "float16", "bfloat16"])
     return parser
 
 

@@ -184,9 +184,12 @@ class Pretrained:
         load_weights(module, source)
         return module.to(device).eval()
 
-    def save_pretrained(self, directory: str | Path) -> Path:
+    def save_pretrained(self, directory: str | Path, dtype: torch.dtype | None = None) -> Path:
         """Write ``directory/{weights.safetensors, config.json}`` atomically (the directory appears or is
-        replaced whole); returns it. An existing directory that is not a pretrained one is refused."""
+        replaced whole); returns it. An existing directory that is not a pretrained one is refused.
+        ``dtype`` (e.g. ``torch.float16``): the float32 tensors are stored in it (half the bytes; float64
+        ones, such as normaliser statistics, stay); :meth:`from_pretrained` loads them into the module's own
+        dtype."""
         if not isinstance(self, nn.Module):
             raise TypeError(f"{type(self).__name__}.save_pretrained: not a torch module")
         directory = Path(directory)
@@ -201,10 +204,16 @@ class Pretrained:
             "class": type(self).__name__,
             "config": self.pretrained_config(),
         }
+        tensors = module_tensors(self)
+        if dtype is not None:
+            if not dtype.is_floating_point:
+                raise CheckpointError(f"save_pretrained: dtype={dtype}; expected a floating-point dtype")
+            tensors = {k: v.to(dtype) if v.dtype == torch.float32 else v for k, v in tensors.items()}
+            doc["weights_dtype"] = str(dtype).removeprefix("torch.")
         text = json.dumps(doc, indent=2, default=str)
         try:
             with atomic_dir(directory) as tmp:
-                write_weights(tmp / WEIGHTS, module_tensors(self))
+                write_weights(tmp / WEIGHTS, tensors)
                 (tmp / CONFIG).write_text(text)
         except Exception as e:  # OSError, or safetensors' own error on a full disk
             raise CheckpointError(f"{directory}: could not write the module ({describe_io_error(e)})") from e
