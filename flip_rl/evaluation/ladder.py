@@ -271,6 +271,14 @@ def run_ladder(
         write_text_atomic(done, json.dumps({"request": request, "episodes": result["episodes"]}, indent=2))
         evaluated.append(row.name)
     summary = ladder_summary(ladder_dir, todo)
+    summary["policies"] = {  # what the rows' policies were (the table names them)
+        variant: {
+            "checkpoint": requests[row.name]["policy_ckpt"],
+            "labelled_episodes_per_task": int(cfg.policy.labelled_episodes_per_task),
+        }
+        for row in todo
+        if (variant := row.variant) is not None
+    }
     write_text_atomic(ladder_dir / "ladder.json", json.dumps(summary, indent=2))
     write_text_atomic(ladder_dir / "ladder.md", ladder_markdown(summary))
     return {**summary, "evaluated": evaluated, "skipped": skipped}

@@ -246,4 +246,10 @@ def ladder_markdown(summary: dict[str, Any]) -> str:
             split,
         ]
         lines.append("| " + " | ".join(cells) + " |")
+    for variant, info in sorted(summary.get("policies", {}).items()):
+        labelled = info.get("labelled_episodes_per_task") or "all"
+        lines.append(
+            f"\n`{variant}` policy: {info.get('checkpoint', '?')}, trained on the actions of {labelled} "
+            "training demos per task"
+        )
     return "\n".join(lines) + "\n"

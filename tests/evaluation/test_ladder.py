@@ -291,6 +291,8 @@ def test_an_interrupted_ladder_resumes_without_running_an_episode_twice(tmp_path
     assert [r["successes"] for r in summary["rows"]] == [4, 4, 2]  # even init states succeed
     text = (run_dir / "ladder" / "ladder.md").read_text()
     assert text.splitlines()[2].startswith("| expert | 2/3 = 67 %")
+    assert summary["policies"] == {"dp": {"checkpoint": "step_1", "labelled_episodes_per_task": 0}}
+    assert "`dp` policy: step_1, trained on the actions of all training demos per task" in text
     again = run_ladder(cfg, run_dir, episodes=3, row_kwargs=kwargs())
     assert again["skipped"] == ["expert", "dp", "train_state_dp"] and started == []
 
