@@ -2,7 +2,7 @@
 
     OMP_NUM_THREADS=1 nice python benchmarks/trainer_rates.py --synthetic                   # tiny shapes, all five
     OMP_NUM_THREADS=1 nice python benchmarks/trainer_rates.py --store RUN                   # tiny, a recipe run's store
-    OMP_NUM_THREADS=1 nice python benchmarks/trainer_rates.py --synthetic --preset paper --trainers policy dynamics --batch-scale 0.0625 --steps 1 --warmup 1
+    OMP_NUM_THREADS=1 nice python benchmarks/trainer_rates.py --synthetic --preset paper --trainers policy dynamics --batch-scale 0.0625 --steps 1 --warmup 1 --episodes-per-task 2 --length 8
 
 For each trainer (autoencoder, action, dynamics, value, policy) the model, loss and batch sampler are built
 as its ``flip_rl.trainers.<name>.train`` builds them (the same builder functions, the same sampler call),

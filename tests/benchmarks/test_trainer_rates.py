@@ -9,6 +9,8 @@ from pathlib import Path
 
 import pytest
 
+from flip_rl.testing.stores import write_synthetic_store
+
 SCRIPT = Path(__file__).resolve().parents[2] / "benchmarks" / "trainer_rates.py"
 
 
@@ -71,3 +73,12 @@ def test_main_prints_a_row_per_trainer(capsys):
     assert "| action | tiny | 4 (preset 16) |" in out
     assert "| policy | tiny | 4 (preset 16) |" in out
     assert "batch scaled ×0.25" in out and "machine: " in out and "load average" in out
+
+
+def test_main_reads_a_recipe_run_directory(tmp_path, capsys):
+    write_synthetic_store(tmp_path / "run" / "store", episodes_per_task=2, length=10)
+    argv = ["--store", str(tmp_path / "run"), "--trainers", "value", "--windows", "1", "--steps", "1"]
+    argv += ["--warmup", "0", "--sampler-seconds", "0", "value.conv_channels=[4,8]", "value.frame_dim=16"]
+    assert _module().main(argv) == 0
+    out = capsys.readouterr().out
+    assert "| value | tiny | 16 |" in out and "`LIVSubtrajectorySampler.sample`" in out
