@@ -114,3 +114,27 @@ def best_of_n_metrics(
     """:func:`flow_metrics` of the oracle best of N samples (B×N×...×L×K×2), keys suffixed ``_best``."""
     metrics = flow_metrics(best_of_n(samples, gt), gt, threshold_px, valid)
     return {f"{k}_best": v for k, v in metrics.items() if k != "moving_fraction"}
+
+
+def static_flow(gt: torch.Tensor) -> torch.Tensor:
+    """The no-motion prediction: every point stays at its query point (step 0) — ...×L×K×2 → like ``gt``."""
+    return gt[..., :1, :, :].expand_as(gt)
+
+
+def static_metrics(
+    gt: torch.Tensor, threshold_px: float = 1.0, valid: torch.Tensor | None = None
+) -> dict[str, float]:
+    """:func:`flow_metrics` of :func:`static_flow` (the baseline of predicting no motion), keys suffixed ``_static``."""
+    metrics = flow_metrics(static_flow(gt), gt, threshold_px, valid)
+    return {f"{k}_static": v for k, v in metrics.items() if k != "moving_fraction"}
+
+
+def mean_sample_metrics(
+    samples: torch.Tensor, gt: torch.Tensor, threshold_px: float = 1.0, valid: torch.Tensor | None = None
+) -> dict[str, float]:
+    """``ade_moving`` / ``ade_all`` of each of the N samples (B×N×...×L×K×2), averaged over the N; keys
+    suffixed ``_mean_sample``. The expected error of one sample drawn at random: with identical samples it
+    equals the best-of-N figure, with samples that differ it is higher."""
+    n = samples.shape[1]
+    per = [flow_metrics(samples[:, i], gt, threshold_px, valid) for i in range(n)]
+    return {f"{k}_mean_sample": sum(m[k] for m in per) / n for k in ("ade_moving", "ade_all")}

@@ -7,7 +7,8 @@ On a successful demo a good value increases with time. Per curve ``v`` (``T`` va
 - ``tv_over_range``: total variation ``sum |v[t+1] - v[t]|`` over the range ``max v - min v``
   (1 for a monotone curve, larger when jagged; NaN for a constant curve).
 
-``success_auc`` is the ROC AUC of final-state values of successful (positive) vs failed episodes.
+``success_auc`` is the ROC AUC of final-state values of successful (positive) vs failed episodes;
+``rollout_auc`` the same of closed-loop rollouts, refused with fewer than 10 of either.
 """
 
 from __future__ import annotations
@@ -76,3 +77,22 @@ def success_auc(success_scores: Sequence[float], failure_scores: Sequence[float]
         )
     diff = pos[:, None] - neg[None, :]
     return float(((diff > 0).double() + 0.5 * (diff == 0).double()).mean())
+
+
+MIN_ROLLOUTS_PER_CLASS = 10
+
+
+def rollout_auc(
+    success_scores: Sequence[float],
+    failure_scores: Sequence[float],
+    min_per_class: int = MIN_ROLLOUTS_PER_CLASS,
+) -> float:
+    """:func:`success_auc` of closed-loop rollouts' scores, refused (InputError naming both counts) with
+    fewer than ``min_per_class`` successful or failed rollouts."""
+    n_pos, n_neg = len(success_scores), len(failure_scores)
+    if n_pos < min_per_class or n_neg < min_per_class:
+        raise InputError(
+            f"rollout ROC-AUC needs at least {min_per_class} successful and {min_per_class} failed rollouts, "
+            f"got {n_pos} successful and {n_neg} failed"
+        )
+    return success_auc(success_scores, failure_scores)

@@ -97,3 +97,32 @@ def test_best_of_n_picks_the_closest_sample() -> None:
 def test_shape_mismatch_raises() -> None:
     with pytest.raises(ValueError, match="L×K×2"):
         flow_metrics(torch.zeros(1, 3, 2, 2), torch.zeros(1, 4, 2, 2))
+
+
+def test_static_baseline_scores_the_no_motion_prediction():
+    from flip_rl.metrics.flow import static_flow, static_metrics
+
+    gt = torch.zeros(1, 3, 2, 2)
+    gt[0, 1:, 0, 0] = torch.tensor([2.0, 4.0])  # point 0 moves 2 px per step along u, point 1 stays
+    assert torch.equal(static_flow(gt), gt[:, :1].expand_as(gt))
+    m = static_metrics(gt)
+    assert m["ade_moving_static"] == pytest.approx(3.0)  # errors 2 and 4 px at the two moving steps
+    assert m["ade_all_static"] == pytest.approx(1.5) and "moving_fraction_static" not in m
+
+
+def test_best_of_n_is_at_most_the_mean_sample_and_equal_for_identical_samples():
+    from flip_rl.metrics.flow import mean_sample_metrics
+
+    g = torch.Generator().manual_seed(0)
+    gt = torch.randn(5, 4, 3, 2, generator=g).cumsum(1) * 3
+    samples = gt[:, None] + torch.randn(5, 6, 4, 3, 2, generator=g) * 2
+    best = best_of_n_metrics(samples, gt)["ade_all_best"]
+    mean = mean_sample_metrics(samples, gt)
+    assert best < mean["ade_all_mean_sample"] and set(mean) == {
+        "ade_moving_mean_sample",
+        "ade_all_mean_sample",
+    }
+    same = samples[:, :1].expand_as(samples)
+    assert best_of_n_metrics(same, gt)["ade_all_best"] == pytest.approx(
+        mean_sample_metrics(same, gt)["ade_all_mean_sample"]
+    )

@@ -49,3 +49,16 @@ def test_success_auc():
     assert success_auc([1.0, 2.0], [1.0, 0.0]) == pytest.approx(0.875)  # a tie counts one half
     with pytest.raises(InputError, match="failed"):
         success_auc([1.0], [])
+
+
+def test_rollout_auc_on_toy_scores_and_its_refusal():
+    from flip_rl.metrics.value import rollout_auc
+
+    high, low = [float(x) for x in range(10, 20)], [float(x) for x in range(10)]
+    assert rollout_auc(high, low) == 1.0  # perfect separation
+    assert rollout_auc(low, high) == 0.0  # reversed
+    assert rollout_auc([1.0] * 10, [1.0] * 12) == 0.5  # all tied
+    with pytest.raises(InputError, match="got 9 successful and 12 failed"):
+        rollout_auc(high[:9], low + [0.5, 0.7])
+    with pytest.raises(InputError, match="got 10 successful and 3 failed"):
+        rollout_auc(high, low[:3])
