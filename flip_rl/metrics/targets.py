@@ -97,10 +97,13 @@ def format_number(x: float) -> str:
 def format_target(record: TargetRecord) -> str:
     """``PSNR 18.6 dB vs copy-last 19.6 dB (target ≥ copy-last + 1.5 dB: no)``."""
     unit = record.get("unit", "")
+
+    def shown(x: float) -> str:
+        return format_number(x) + (unit if math.isfinite(float(x)) else "")
+
     return (
-        f"{record['name']} {format_number(record['value'])}{unit} vs {record['baseline_name']} "
-        f"{format_number(record['baseline'])}{unit} (target {record['target']}: "
-        f"{'yes' if record['met'] else 'no'})"
+        f"{record['name']} {shown(record['value'])} vs {record['baseline_name']} {shown(record['baseline'])} "
+        f"(target {record['target']}: {'yes' if record['met'] else 'no'})"
     )
 
 

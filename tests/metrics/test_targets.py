@@ -62,4 +62,9 @@ def test_one_line_format():
     met = target_record("Spearman with time", 0.91, "time", 1.0, "≥ 0.8", True)
     assert targets_line("value", [met]) == "value: Spearman with time 0.91 vs time 1.00 (target ≥ 0.8: yes)"
     assert targets_line("action", []) == "action: no target figures"
+    no_moving = at_most_times_baseline("ADE(moving)", math.nan, "static", math.nan, 0.7, " px")
+    assert (
+        targets_line("action", [no_moving])
+        == "action: ADE(moving) n/a vs static n/a (target ≤ 0.7 × static: no)"
+    )
     assert format_number(math.nan) == "n/a" and format_number(3.14159) == "3.14"
