@@ -27,7 +27,8 @@ from flip_rl.data.spec import DataSpec
 from flip_rl.data.store import open_store
 from flip_rl.errors import InputError
 from flip_rl.io import write_text_atomic
-from flip_rl.metrics.flow import best_of_n_metrics, flow_metrics
+from flip_rl.metrics.flow import best_of_n_metrics, flow_metrics, mean_sample_metrics, static_metrics
+from flip_rl.metrics.targets import TargetRecord, at_most_times_baseline, targets_line
 from flip_rl.modules.action import ActionShapes, load_action_module, make_action_module
 from flip_rl.modules.pretrained import network_section
 from flip_rl.objectives.action import make_action_loss
@@ -72,8 +73,9 @@ def evaluate_module(
 
     Metrics are computed over the concatenation of all batches (not averaged per batch); the visibility
     mask is not applied (tracks are scored where the tracker put them, visible or not). Also returns
-    ``ms_per_sample``, the wall time of :meth:`generate` per generated flow, and (N > 1)
-    ``sample_spread_px``, the mean distance of a sample's points from the mean of the N samples.
+    the static baseline's (``*_static``: no point moves), ``ms_per_sample``, the wall time of
+    :meth:`generate` per generated flow, and (N > 1) ``sample_spread_px``, the mean distance of a sample's
+    points from the mean of the N samples, and the N samples' mean errors (``*_mean_sample``).
     Batches go to ``module``'s device (``device`` is the fallback of a module without parameters).
     """
     module.eval()
@@ -91,12 +93,42 @@ def evaluate_module(
         gts.append(batch.get(FLOW_POINTS).float().cpu())
     pred, gt = torch.cat(preds), torch.cat(gts)
     out = flow_metrics(pred, gt, threshold_px)
+    out.update(static_metrics(gt, threshold_px))
     if num_samples > 1:
         every = torch.cat(samples)
         out.update(best_of_n_metrics(every, gt, threshold_px))
+        out.update(mean_sample_metrics(every, gt, threshold_px))
         out["sample_spread_px"] = float((every - every.mean(1, keepdim=True)).norm(dim=-1).mean())
     out["ms_per_sample"] = 1000.0 * seconds / max(count, 1)
     return out
+
+
+STATIC_ADE_FACTOR = 0.7  # target: ADE on moving points ≤ 0.7 × the static prediction's
+BEST_OF_N_FACTOR = 0.9  # target: best-of-N ADE ≤ 0.9 × the mean sample's (samples that differ)
+
+
+def action_targets(metrics: dict[str, float]) -> list[TargetRecord]:
+    """The action module's targets from :func:`evaluate_module`'s metrics: ADE(moving) ≤ 0.7 × static, and
+    (N > 1; NaN otherwise, never met) best-of-N ADE(all) ≤ 0.9 × the mean sample's."""
+    nan = float("nan")
+    return [
+        at_most_times_baseline(
+            "ADE(moving)",
+            metrics["ade_moving"],
+            "static",
+            metrics["ade_moving_static"],
+            STATIC_ADE_FACTOR,
+            " px",
+        ),
+        at_most_times_baseline(
+            "best-of-N ADE(all)",
+            metrics.get("ade_all_best", nan),
+            "mean sample",
+            metrics.get("ade_all_mean_sample", nan),
+            BEST_OF_N_FACTOR,
+            " px",
+        ),
+    ]
 
 
 def _device_of(module: nn.Module, fallback: str | torch.device = "cpu") -> torch.device:
@@ -137,8 +169,17 @@ def train(cfg: Any, store: Any, run_dir: str | Path, progress: bool = True) -> d
     return result
 
 
-def evaluate(cfg: Any, store: Any, ckpt: str | Path, out_dir: str | Path | None = None) -> dict[str, Any]:
-    """Metrics of a checkpoint on ``store``'s held-out episodes (printed; JSON in ``out_dir`` if given)."""
+def evaluate(
+    cfg: Any,
+    store: Any,
+    ckpt: str | Path,
+    out_dir: str | Path | None = None,
+    num_samples: int | None = None,
+) -> dict[str, Any]:
+    """Metrics of a checkpoint on ``store``'s held-out episodes (printed; JSON in ``out_dir`` if given).
+
+    ``num_samples``: N of the best-of-N figures (default ``action.eval_samples``), drawn at the training
+    seed. The result's ``targets`` (:func:`action_targets`) are printed as one line too."""
     if store is None:
         raise InputError("eval action: --store is required (the held-out episodes to score)")
     acfg: ActionConfig = cfg.action
@@ -146,15 +187,22 @@ def evaluate(cfg: Any, store: Any, ckpt: str | Path, out_dir: str | Path | None 
     module = load_action_module(ckpt, device)
     store = open_store(store, cfg)
     batches = validation_batches(store, acfg, seed=acfg.train.seed)
-    metrics = evaluate_module(
-        module, batches, acfg.eval_samples, acfg.moving_threshold_px, acfg.train.seed, device
-    )
-    result = {"ckpt": str(ckpt), "variant": module.cfg.variant, **metrics}
+    n = acfg.eval_samples if num_samples is None else int(num_samples)
+    metrics = evaluate_module(module, batches, n, acfg.moving_threshold_px, acfg.train.seed, device)
+    targets = action_targets(metrics)
+    result = {
+        "ckpt": str(ckpt),
+        "variant": module.cfg.variant,
+        "num_samples": n,
+        **metrics,
+        "targets": targets,
+    }
     print(
         f"action [{module.cfg.variant}] held-out: ADE(moving) {metrics['ade_moving']:.3f} px, "
         f"LTDR(moving) {metrics['ltdr_moving']:.3f}, ADE(all) {metrics['ade_all']:.3f} px, "
         f"{metrics['ms_per_sample']:.2f} ms/sample"
     )
+    print(targets_line("action", targets))
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         write_text_atomic(Path(out_dir) / "action_eval.json", json.dumps(result, indent=2))

@@ -43,6 +43,7 @@ from flip_rl.data.schema import (
 from flip_rl.data.spec import DataSpec
 from flip_rl.errors import InputError
 from flip_rl.io import atomic_path, write_text_atomic
+from flip_rl.metrics.targets import TargetRecord, above_baseline, at_least_baseline_plus, targets_line
 from flip_rl.metrics.video import video_metrics
 from flip_rl.modules.autoencoder import LatentAutoencoder
 from flip_rl.modules.dynamics import (
@@ -338,6 +339,25 @@ def write_samples(
     return [str(png), str(mp4)]
 
 
+COPY_LAST_PSNR_MARGIN_DB = 1.5  # target: PSNR ≥ copy-last + 1.5 dB
+
+
+def dynamics_targets(summary: dict[str, Any]) -> list[TargetRecord]:
+    """The dynamics module's targets from :func:`generate_and_score`'s means: PSNR ≥ copy-last + 1.5 dB,
+    SSIM > copy-last's."""
+    return [
+        at_least_baseline_plus(
+            "PSNR",
+            summary["psnr_mean"],
+            "copy-last",
+            summary["copy_psnr_mean"],
+            COPY_LAST_PSNR_MARGIN_DB,
+            " dB",
+        ),
+        above_baseline("SSIM", summary["ssim_mean"], "copy-last", summary["copy_ssim_mean"]),
+    ]
+
+
 def evaluate(
     cfg: FlipConfig,
     store: Any,
@@ -348,7 +368,8 @@ def evaluate(
     """Evaluate a dynamics checkpoint on ``cfg.dynamics.eval_clips`` held-out clips with ground-truth flows.
 
     Steps / guidance from ``cfg.dynamics`` (``num_inference_steps`` overrides). Returns the mean metrics
-    (floats) and, when ``out_dir`` is given, writes ``metrics.json`` (with per-clip values) and samples.
+    (floats) and the ``targets`` (:func:`dynamics_targets`, printed as one line) and, when ``out_dir`` is
+    given, writes ``metrics.json`` (with per-clip values) and samples.
     """
     store = ae_trainer.open_store(store, cfg)
     dcfg = cfg.dynamics
@@ -367,6 +388,8 @@ def evaluate(
             "ckpt": str(ckpt),
         }
     )
+    summary["targets"] = dynamics_targets(summary)
+    print(targets_line("dynamics", summary["targets"]))
     if out_dir is not None:
         out = Path(out_dir)
         summary["files"] = write_samples(out, res["history"], res["pred"], res["target"])

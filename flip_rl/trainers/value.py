@@ -13,6 +13,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -31,7 +32,8 @@ from flip_rl.data.value_samples import (
 )
 from flip_rl.errors import InputError
 from flip_rl.io import write_text_atomic
-from flip_rl.metrics.value import curve_metrics, success_auc
+from flip_rl.metrics.targets import TargetRecord, at_least_threshold, targets_line
+from flip_rl.metrics.value import curve_metrics, rollout_auc, success_auc
 from flip_rl.modules.value import LIVValue, build_value_module, load_value_module
 from flip_rl.objectives.value import LIVLoss
 from flip_rl.trainers.distributed import rank_seed
@@ -165,9 +167,39 @@ def train(cfg: Any, store: Any, run_dir: str | Path) -> dict[str, Any]:
     return result
 
 
-def evaluate(cfg: Any, store: Any, ckpt: str | Path, out_dir: str | Path | None = None) -> dict[str, Any]:
+SPEARMAN_TARGET = 0.8  # Spearman with time on held-out demos, averaged per demo
+ROLLOUT_AUC_TARGET = 0.9  # ROC-AUC between successful and failed closed-loop rollouts
+
+RolloutScorer = Callable[[LIVValue, Any], dict[str, Any]]
+
+
+def value_targets(metrics: dict[str, Any]) -> list[TargetRecord]:
+    """The value module's targets: Spearman with time (per held-out demo, averaged) ≥ 0.8 (time itself: 1),
+    and, where ``metrics`` has ``rollout_auc``, the rollouts' ROC-AUC ≥ 0.9 (chance: 0.5)."""
+    out = [at_least_threshold("Spearman with time", metrics["spearman"], "time", 1.0, SPEARMAN_TARGET)]
+    if "rollout_auc" in metrics:
+        out.append(
+            at_least_threshold("rollout ROC-AUC", metrics["rollout_auc"], "chance", 0.5, ROLLOUT_AUC_TARGET)
+        )
+    return out
+
+
+def evaluate(
+    cfg: Any,
+    store: Any,
+    ckpt: str | Path,
+    out_dir: str | Path | None = None,
+    rollout_scores: RolloutScorer | None = None,
+) -> dict[str, Any]:
     """Value-curve metrics of a checkpoint on ``store``; with ``out_dir``, also writes
-    ``value_metrics.json`` and ``value_curves.png`` there."""
+    ``value_metrics.json`` and ``value_curves.png`` there. The ``targets`` (:func:`value_targets`) are
+    printed as one line.
+
+    ``rollout_scores(module, store)``: the scores of closed-loop rollouts
+    (:func:`flip_rl.evaluation.value_rollouts.rollout_scorer`), a dict with ``success_scores`` and
+    ``failure_scores`` (lists of floats) and anything else to keep under ``rollouts``; their ROC-AUC
+    (:func:`~flip_rl.metrics.value.rollout_auc`, refused with fewer than 10 of either) becomes ``rollout_auc``.
+    """
     if store is None:
         store = getattr(getattr(cfg, "data", None), "store", None)
         if store is None or not Path(store).exists():
@@ -177,6 +209,12 @@ def evaluate(cfg: Any, store: Any, ckpt: str | Path, out_dir: str | Path | None 
     metrics = value_metrics(module, store)
     metrics["ckpt"] = str(ckpt)
     metrics["clip_length"] = module.clip_length
+    if rollout_scores is not None:
+        scores = rollout_scores(module, store)
+        metrics["rollout_auc"] = rollout_auc(scores["success_scores"], scores["failure_scores"])
+        metrics["rollouts"] = scores
+    metrics["targets"] = value_targets(metrics)
+    print(targets_line("value", metrics["targets"]))
     if out_dir is not None:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)

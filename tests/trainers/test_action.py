@@ -64,9 +64,31 @@ def test_train_checkpoint_reload_evaluate(store, tmp_path: Path, variant: str, c
     assert out[PRED_POINTS].shape == batch[FLOW_POINTS].shape
 
     metrics = evaluate(cfg, store, tmp_path / "run" / "ckpt", out_dir=tmp_path / "eval")
-    assert "ADE(moving)" in capsys.readouterr().out
+    printed = capsys.readouterr().out
+    assert "ADE(moving)" in printed
     assert (tmp_path / "eval" / "action_eval.json").exists()
     assert metrics["variant"] == variant and metrics["ade_all"] >= 0
+    # the targets against the static prediction and the mean sample, printed as one line
+    assert [t["baseline_name"] for t in metrics["targets"]] == ["static", "mean sample"]
+    assert metrics["num_samples"] == 2 and metrics["ade_all_best"] <= metrics["ade_all_mean_sample"] + 1e-6
+    assert metrics["targets"][0]["baseline"] == pytest.approx(metrics["ade_moving_static"], nan_ok=True)
+    line = next(x for x in printed.splitlines() if x.startswith("action: "))
+    assert "vs static" in line and "(target ≤ 0.7 × static: " in line and " | best-of-N ADE(all) " in line
+
+
+def test_action_targets_on_known_figures() -> None:
+    from flip_rl.trainers.action import action_targets
+
+    figures = {"ade_moving": 3.0, "ade_moving_static": 5.0, "ade_all_best": 1.0, "ade_all_mean_sample": 1.05}
+    static, spread = action_targets(figures)
+    assert static["met"] and static["target"] == "≤ 0.7 × static"  # 3.0 ≤ 3.5
+    assert not spread["met"]  # 1.0 > 0.9 × 1.05: the samples barely differ
+    one_sample = action_targets({"ade_moving": 4.0, "ade_moving_static": 5.0})
+    assert (
+        not one_sample[0]["met"]
+        and not one_sample[1]["met"]
+        and one_sample[1]["value"] != one_sample[1]["value"]
+    )
 
 
 def test_resume_continues_from_the_last_checkpoint(store, tmp_path: Path) -> None:

@@ -118,7 +118,7 @@ def test_cached_and_on_the_fly_batches_give_the_same_loss_and_gradients(store):
     assert all(torch.allclose(x, y, atol=1e-6, rtol=1e-4) for x, y in zip(ga, gb, strict=True))
 
 
-def test_train_load_and_evaluate_dynamics(store, tmp_path):
+def test_train_load_and_evaluate_dynamics(store, tmp_path, capsys):
     cfg = load_config("tiny", OVERRIDES)
     run = tmp_path / "run" / "dynamics"
     out = dyn_trainer.train(cfg, store, run, progress=False)  # trains the autoencoder beside it first
@@ -145,6 +145,13 @@ def test_train_load_and_evaluate_dynamics(store, tmp_path):
     } <= set(res)
     saved = json.loads((tmp_path / "eval" / "metrics.json").read_text())
     assert len(saved["per_clip"]["psnr"]) == 3
+    psnr, ssim = res["targets"]
+    assert (psnr["baseline"], ssim["baseline"]) == (res["copy_psnr_mean"], res["copy_ssim_mean"])
+    assert (
+        psnr["met"] == (res["psnr_mean"] >= res["copy_psnr_mean"] + 1.5)
+        and saved["targets"] == res["targets"]
+    )
+    assert "dynamics: PSNR " in capsys.readouterr().out
     assert (tmp_path / "eval" / "samples.png").stat().st_size > 0 and (
         tmp_path / "eval" / "samples.mp4"
     ).stat().st_size > 0

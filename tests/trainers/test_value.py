@@ -94,6 +94,32 @@ def test_evaluate_writes_metrics_and_a_plot(trained, store, tmp_path):
     saved = json.loads((tmp_path / "value_metrics.json").read_text())
     assert saved["clip_length"] == 1
     assert (tmp_path / "value_curves.png").read_bytes()[:4] == b"\x89PNG"
+    (spearman,) = out["targets"]
+    assert spearman["value"] == out["spearman"] and spearman["met"] == (out["spearman"] >= 0.8)
+    assert saved["targets"] == out["targets"]
+
+
+def test_evaluate_adds_the_rollouts_auc_to_the_targets(trained, store, capsys):
+    cfg, run, _ = trained
+
+    def scores(module, store):
+        return {"success_scores": [1.0 + i for i in range(10)], "failure_scores": [-1.0] * 10 + [99.0]}
+
+    out = evaluate(cfg, store, run / "ckpt", rollout_scores=scores)
+    assert out["rollout_auc"] == pytest.approx(100 / 110)  # 100 of 110 pairs: each success beats ten failures
+    assert [t["name"] for t in out["targets"]] == ["Spearman with time", "rollout ROC-AUC"]
+    assert out["targets"][1]["met"]
+    line = capsys.readouterr().out.strip().splitlines()[-1]
+    assert (
+        line.startswith("value: Spearman with time ")
+        and "rollout ROC-AUC 0.91 vs chance 0.50 (target ≥ 0.9: yes)" in line
+    )
+
+    def too_few(module, store):
+        return {"success_scores": [1.0] * 10, "failure_scores": [0.0] * 4}
+
+    with pytest.raises(InputError, match="got 10 successful and 4 failed"):
+        evaluate(cfg, store, run / "ckpt", rollout_scores=too_few)
 
 
 def test_training_resumes_from_the_latest_checkpoint(store, tmp_path):
