@@ -94,6 +94,12 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument(
             "--episodes", type=int, default=None, help="episodes per task (= eval.episodes_per_task)"
         )
+        if name == "eval":
+            p.add_argument(
+                "--rollouts",
+                default=None,
+                help="eval value: closed-loop output (e.g. RUN/ladder) whose episode videos to score (ROC-AUC)",
+            )
         _add_config_args(p)
 
     # -- viz --------------------------------------------------------------------------------------

@@ -12,6 +12,7 @@ scripted expert's continuation from each replanning state (:class:`~flip_rl.plan
 from __future__ import annotations
 
 import argparse
+import functools
 from pathlib import Path
 from typing import Any
 
@@ -20,9 +21,11 @@ from flip_rl.config import FlipConfig
 from flip_rl.data.language import make_language_encoder
 from flip_rl.errors import InputError
 from flip_rl.evaluation.closed_loop import evaluate_closed_loop, make_agent_env
+from flip_rl.evaluation.value_rollouts import rollout_scorer
 from flip_rl.planners.oracle import OraclePlanner, OracleRecorder
 from flip_rl.trainers import dispatch
 from flip_rl.trainers import policy as policy_trainer
+from flip_rl.trainers import value as value_trainer
 
 
 def world_model_dir_of(policy_ckpt: str | Path) -> Path:
@@ -114,7 +117,17 @@ def evaluate_with_oracle_plans(
 
 
 def cli_eval(args: argparse.Namespace) -> int:
-    """``flip-rl eval MODULE``: the policy through :func:`evaluate_policy`, other modules as their trainer."""
+    """``flip-rl eval MODULE``: the policy through :func:`evaluate_policy`, other modules as their trainer;
+    ``eval value --rollouts DIR`` adds the ROC-AUC of the closed-loop rollouts below DIR
+    (:mod:`flip_rl.evaluation.value_rollouts`)."""
+    rollouts = getattr(args, "rollouts", None)
+    if rollouts is not None and args.module != "value":
+        raise InputError(f"--rollouts scores closed-loop episodes with the value module, not {args.module}")
     if args.module == "policy":
         return dispatch.cli_eval(args, evaluate=evaluate_policy)
+    if rollouts is not None:
+        scorer = rollout_scorer(rollouts)
+        return dispatch.cli_eval(
+            args, evaluate=functools.partial(value_trainer.evaluate, rollout_scores=scorer)
+        )
     return dispatch.cli_eval(args)

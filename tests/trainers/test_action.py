@@ -74,6 +74,11 @@ def test_train_checkpoint_reload_evaluate(store, tmp_path: Path, variant: str, c
     assert metrics["targets"][0]["baseline"] == pytest.approx(metrics["ade_moving_static"], nan_ok=True)
     line = next(x for x in printed.splitlines() if x.startswith("action: "))
     assert "vs static" in line and "(target ≤ 0.7 × static: " in line and " | best-of-N ADE(all) " in line
+    from flip_rl import cli
+
+    argv = ["eval", "action", "--store", str(store.path), "--ckpt", str(tmp_path / "run" / "ckpt")]
+    assert cli.main([*argv, *SMALL, f"action.variant={variant}", "annotate.horizon=4"]) == 0
+    assert line in capsys.readouterr().out.splitlines()  # the same line from `flip-rl eval action`
 
 
 def test_action_targets_on_known_figures() -> None:

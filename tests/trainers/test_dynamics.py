@@ -151,7 +151,15 @@ def test_train_load_and_evaluate_dynamics(store, tmp_path, capsys):
         psnr["met"] == (res["psnr_mean"] >= res["copy_psnr_mean"] + 1.5)
         and saved["targets"] == res["targets"]
     )
-    assert "dynamics: PSNR " in capsys.readouterr().out
+    line = next(x for x in capsys.readouterr().out.splitlines() if x.startswith("dynamics: PSNR "))
+    assert "vs copy-last" in line and " | SSIM " in line
+    from flip_rl import cli
+
+    assert (
+        cli.main(["eval", "dynamics", "--store", str(store.path), "--ckpt", str(run / "ckpt"), *OVERRIDES])
+        == 0
+    )
+    assert line in capsys.readouterr().out.splitlines()  # the same line from `flip-rl eval dynamics`
     assert (tmp_path / "eval" / "samples.png").stat().st_size > 0 and (
         tmp_path / "eval" / "samples.mp4"
     ).stat().st_size > 0
