@@ -129,24 +129,51 @@ def _train_stage(name: str) -> Callable[[Run], dict[str, Any]]:
     return stage
 
 
+def _ladder_rollouts(run: Run) -> tuple[Any, str | None]:
+    """The value's rollout scorer over the run's ``ladder/`` episodes, or None and why not."""
+    from flip_rl.evaluation.value_rollouts import check_rollout_counts, read_rollouts, rollout_scorer
+
+    ladder = run.dir / "ladder"
+    if not ladder.is_dir():
+        return None, "no ladder/ in the run (the ladder stages are opt-in)"
+    try:
+        check_rollout_counts(read_rollouts(ladder))
+    except InputError as err:
+        return None, str(err)
+    return rollout_scorer(ladder), None
+
+
 def stage_evaluate_modules(run: Run) -> dict[str, Any]:
-    """Offline metrics of each trained module on held-out episodes (ADE/LTDR, PSNR/SSIM, value curves)."""
+    """Offline metrics of each trained module on held-out episodes (ADE/LTDR, PSNR/SSIM, value curves), and
+    the world model's targets (one line per module in ``target_lines``; the value's rollout ROC-AUC when
+    the run's ``ladder/`` holds at least 10 successful and 10 failed episodes with videos)."""
     import importlib
+
+    from flip_rl.metrics.targets import targets_line
 
     # the run's policy, else the acting ladder's (policy_<variant>/); neither: "policy", which names it missing
     policies = [d.name for d in (run.module_dir("policy"), *sorted(run.dir.glob("policy_*"))) if d.is_dir()]
+    scorer, no_rollouts = _ladder_rollouts(run)
     out = {}
     for name in ("action", "dynamics", "value", *(policies or ["policy"])):
         trainer = importlib.import_module(f"flip_rl.trainers.{name.split('_')[0]}")
         mdir = run.module_dir(name)
-        out[name] = _plain(trainer.evaluate(run.cfg, str(run.store), str(mdir / "ckpt"), out_dir=str(mdir)))
+        extra = {"rollout_scores": scorer} if name == "value" and scorer is not None else {}
+        out[name] = _plain(
+            trainer.evaluate(run.cfg, str(run.store), str(mdir / "ckpt"), out_dir=str(mdir), **extra)
+        )
     a, d, v, p = out["action"], out["dynamics"], out["value"], out[(policies or ["policy"])[0]]
+    targets = {m: out[m].get("targets", []) for m in ("action", "dynamics", "value")}
+    met = ", ".join(f"{m} {sum(t['met'] for t in ts)}/{len(ts)}" for m, ts in targets.items())
     made = (
         f"held-out metrics: action ADE {a.get('ade_moving', float('nan')):.2f} px (moving points), "
         f"dynamics PSNR {d.get('psnr_mean', float('nan')):.2f} dB (copy-last {d.get('copy_psnr_mean', float('nan')):.2f}), "
-        f"value Spearman {v.get('spearman', float('nan')):.2f}, policy action MSE {p.get('action_mse', float('nan')):.4f}"
+        f"value Spearman {v.get('spearman', float('nan')):.2f}, policy action MSE {p.get('action_mse', float('nan')):.4f}; "
+        f"targets met: {met}"
     )
-    return {"where": str(run.dir), "made": made, **out}
+    lines = [targets_line(m, ts) for m, ts in targets.items()]
+    extra_out = {} if no_rollouts is None else {"rollout_auc_skipped": no_rollouts}
+    return {"where": str(run.dir), "made": made, **out, "target_lines": lines, **extra_out}
 
 
 def stage_long_horizon(run: Run) -> dict[str, Any]:

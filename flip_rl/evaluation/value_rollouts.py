@@ -131,6 +131,24 @@ def language_embeddings(store: Any, tasks: list[str]) -> dict[str, torch.Tensor]
     return out
 
 
+def rollout_counts(rollouts: list[Rollout]) -> tuple[int, int, int]:
+    """(successful with a video, failed with a video, without a video)."""
+    with_video = [r for r in rollouts if r.video is not None]
+    n_pos = sum(r.success for r in with_video)
+    return n_pos, len(with_video) - n_pos, len(rollouts) - len(with_video)
+
+
+def check_rollout_counts(rollouts: list[Rollout]) -> None:
+    """InputError, naming the counts, unless at least 10 successful and 10 failed rollouts have a video."""
+    n_pos, n_neg, n_without = rollout_counts(rollouts)
+    if n_pos < MIN_ROLLOUTS_PER_CLASS or n_neg < MIN_ROLLOUTS_PER_CLASS:
+        raise InputError(
+            f"rollout ROC-AUC needs at least {MIN_ROLLOUTS_PER_CLASS} successful and {MIN_ROLLOUTS_PER_CLASS} "
+            f"failed rollouts with videos, got {n_pos} successful and {n_neg} failed "
+            f"({n_without} more without a video)"
+        )
+
+
 @torch.no_grad()
 def score_rollouts(module: LIVValue, store: Any, rollouts: list[Rollout], last_k: int = 1) -> dict[str, Any]:
     """The value of each rollout's final state (mean of its last ``last_k`` states' values) under its task's
@@ -138,15 +156,8 @@ def score_rollouts(module: LIVValue, store: Any, rollouts: list[Rollout], last_k
 
     Returns ``success_scores`` / ``failure_scores`` (floats), ``n_success`` / ``n_failure`` (scored),
     ``skipped_without_video``, ``last_k`` and ``logs`` (the episode logs read)."""
+    check_rollout_counts(rollouts)
     with_video = [r for r in rollouts if r.video is not None]
-    n_pos = sum(r.success for r in with_video)
-    n_neg = len(with_video) - n_pos
-    if n_pos < MIN_ROLLOUTS_PER_CLASS or n_neg < MIN_ROLLOUTS_PER_CLASS:
-        raise InputError(
-            f"rollout ROC-AUC needs at least {MIN_ROLLOUTS_PER_CLASS} successful and {MIN_ROLLOUTS_PER_CLASS} "
-            f"failed rollouts with videos, got {n_pos} successful and {n_neg} failed "
-            f"({len(rollouts) - len(with_video)} more without a video)"
-        )
     module.eval()
     c, view = module.frames_read
     size = module.network.image_size

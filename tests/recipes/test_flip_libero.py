@@ -325,3 +325,40 @@ def test_the_ladder_preset_runs_its_own_stages(tmp_path):
     assert cfg.ladder.episodes_per_task >= 20
     _, named = recipe.parse_args(["preset=ladder_task5", "stages=[collect]"])
     assert named == ["collect"]
+
+
+def test_evaluate_modules_returns_each_modules_targets_line(tmp_path, monkeypatch):
+    from flip_rl.config import load_config
+    from flip_rl.evaluation.closed_loop import EPISODES_FILE, append_line, open_episode_log
+    from flip_rl.metrics.targets import above_baseline, at_least_threshold, at_most_times_baseline
+    from flip_rl.trainers import action, dynamics, policy, value
+
+    figures = {
+        action: {
+            "ade_moving": 3.0,
+            "targets": [at_most_times_baseline("ADE(moving)", 3.0, "static", 5.0, 0.7)],
+        },
+        dynamics: {"psnr_mean": 20.0, "targets": [above_baseline("SSIM", 0.5, "copy-last", 0.6)]},
+        value: {
+            "spearman": 0.9,
+            "targets": [at_least_threshold("Spearman with time", 0.9, "time", 1.0, 0.8)],
+        },
+        policy: {"action_mse": 0.01},
+    }
+    for module, result in figures.items():
+        monkeypatch.setattr(module, "evaluate", lambda *a, result=result, **k: result)
+    recipe = _load_recipe()
+    run = recipe.Run(load_config("tiny", [f"run_dir={tmp_path}"]))
+    (tmp_path / "policy").mkdir()
+    res = recipe.stage_evaluate_modules(run)
+    assert res["made"].endswith("targets met: action 1/1, dynamics 0/1, value 1/1")
+    assert res["target_lines"] == [
+        "action: ADE(moving) 3.00 vs static 5.00 (target ≤ 0.7 × static: yes)",
+        "dynamics: SSIM 0.50 vs copy-last 0.60 (target > copy-last: no)",
+        "value: Spearman with time 0.90 vs time 1.00 (target ≥ 0.8: yes)",
+    ]
+    assert res["rollout_auc_skipped"].startswith("no ladder/")
+    open_episode_log(tmp_path / "ladder" / "dp" / EPISODES_FILE, {"views": ["agentview"], "image_size": 32})
+    append_line(tmp_path / "ladder" / "dp" / EPISODES_FILE, {"task": "libero_10/0", "success": False})
+    res = recipe.stage_evaluate_modules(run)
+    assert "got 0 successful and 0 failed (1 more without a video)" in res["rollout_auc_skipped"]
