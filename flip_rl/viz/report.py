@@ -2,7 +2,8 @@
 
 Reads what the stages left in a run directory (``stages/<stage>.json``, TorchRL CSV logs under
 ``<module>/logs``, PNG/MP4 files, the acting ladder's ``ladder/ladder.json``) and writes ``report.md`` beside
-them, plus ``training_curves.png``.
+them, plus ``training_curves.png``. The world model's targets (the ``evaluate_modules`` stage's ``targets``
+records) get a table per module beside that module's sample picture.
 """
 
 from __future__ import annotations
@@ -15,8 +16,11 @@ import numpy as np
 
 from flip_rl.evaluation.ladder_table import ladder_markdown
 from flip_rl.io import write_text_atomic
+from flip_rl.metrics.targets import format_number
 
 MODULES = ("autoencoder", "action", "dynamics", "value", "policy")
+# the sample picture each world-model module's evaluation writes into its folder
+TARGET_PICTURES = {"action": "flows.png", "dynamics": "samples.png", "value": "value_curves.png"}
 
 
 def read_scalar_logs(log_dir: Path) -> dict[str, np.ndarray]:
@@ -104,6 +108,37 @@ def section(name: str, result: dict[str, Any], depth: int = 3) -> list[str]:
     return out
 
 
+def _with_unit(x: Any, unit: str) -> str:
+    text = format_number(x)
+    return text if text == "n/a" else text + unit
+
+
+def targets_section(run_dir: Path, evaluated: dict[str, Any]) -> tuple[list[str], set[Path]]:
+    """Markdown of the world model's targets from the ``evaluate_modules`` stage result: per module a table
+    (figure, baseline, target, met) above its sample picture; and the pictures it showed."""
+    lines: list[str] = []
+    shown: set[Path] = set()
+    for module, picture in TARGET_PICTURES.items():
+        records = (evaluated.get(module) or {}).get("targets") or []
+        if not records:
+            continue
+        lines += [f"### {module}", "", "| figure | baseline | target | met |", "|---|---|---|---|"]
+        for r in records:
+            unit = r.get("unit", "")
+            lines.append(
+                f"| {r['name']} {_with_unit(r['value'], unit)} | {r['baseline_name']} "
+                f"{_with_unit(r['baseline'], unit)} | {r['target']} | {'yes' if r['met'] else 'no'} |"
+            )
+        lines.append("")
+        path = run_dir / module / picture
+        if path.exists():
+            lines += [f"![{module} samples]({path.relative_to(run_dir)})", ""]
+            shown.add(path)
+    if lines:
+        lines = ["## World-model targets", "", *lines]
+    return lines, shown
+
+
 def write_report(run_dir: str | Path) -> Path:
     """Write ``run_dir/report.md`` from the stage results and media found in ``run_dir``."""
     run_dir = Path(run_dir)
@@ -134,12 +169,14 @@ def write_report(run_dir: str | Path) -> Path:
     ladder = run_dir / "ladder" / "ladder.json"
     if ladder.exists():
         lines += ["## Acting ladder", "", ladder_markdown(json.loads(ladder.read_text())), ""]
+    target_lines, shown = targets_section(run_dir, results.get("evaluate_modules", {}))
+    lines += target_lines
     lines += ["## Metrics", ""]
     for name, r in results.items():
         body = {k: v for k, v in r.items() if k not in ("where", "seconds", "files", "made")}
         if body:
             lines += section(name, body)
-    pngs = sorted(p for p in run_dir.rglob("*.png") if p.name != "training_curves.png")
+    pngs = sorted(p for p in run_dir.rglob("*.png") if p.name != "training_curves.png" and p not in shown)
     mp4s = sorted(run_dir.rglob("*.mp4"))
     if pngs:
         lines += ["## Pictures", ""] + [f"![{p.stem}]({p.relative_to(run_dir)})" for p in pngs[:24]] + [""]

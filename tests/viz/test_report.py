@@ -49,3 +49,37 @@ def test_report_includes_the_acting_ladder(tmp_path):
     text = write_report(tmp_path).read_text()
     assert "## Acting ladder" in text
     assert "| dp | 7/20 = 35 % [18, 57] | 7/20 = 35 % [18, 57] |" in text
+
+
+def test_report_shows_the_world_model_targets_beside_the_sample_pictures(tmp_path):
+    import imageio.v3 as iio
+    import numpy as np
+
+    from flip_rl.metrics.targets import above_baseline, at_least_baseline_plus, at_least_threshold
+
+    dynamics = [
+        at_least_baseline_plus("PSNR", 18.63, "copy-last", 19.61, 1.5, " dB"),
+        above_baseline("SSIM", 0.61, "copy-last", 0.58),
+    ]
+    value = [at_least_threshold("Spearman with time", 0.85, "time", 1.0, 0.8)]
+    (tmp_path / "stages").mkdir()
+    result = {
+        "where": "w",
+        "made": "m",
+        "dynamics": {"psnr_mean": 18.63, "targets": dynamics},
+        "value": {"targets": value},
+    }
+    (tmp_path / "stages" / "evaluate_modules.json").write_text(json.dumps(result))
+    for module, name in (("dynamics", "samples.png"), ("value", "value_curves.png"), ("policy", "other.png")):
+        (tmp_path / module).mkdir()
+        iio.imwrite(tmp_path / module / name, np.zeros((8, 8, 3), dtype=np.uint8))
+    text = write_report(tmp_path).read_text()
+    section = text.split("## World-model targets")[1].split("## Metrics")[0]
+    assert "### dynamics" in section and "### value" in section and "### action" not in section
+    assert "| PSNR 18.6 dB | copy-last 19.6 dB | ≥ copy-last + 1.5 dB | no |" in section
+    assert "| SSIM 0.61 | copy-last 0.58 | > copy-last | yes |" in section
+    assert "| Spearman with time 0.85 | time 1.00 | ≥ 0.8 | yes |" in section
+    assert section.index("| PSNR") < section.index("(dynamics/samples.png)") < section.index("### value")
+    pictures = text.split("## Pictures")[1]  # the pictures shown beside the targets are not shown twice
+    assert "dynamics/samples.png" not in pictures and "policy/other.png" in pictures
+    assert text.count("(value/value_curves.png)") == 1
