@@ -32,6 +32,7 @@ import torch
 
 from flip_rl.annotate.pipeline import read_video
 from flip_rl.data.language import make_language_encoder
+from flip_rl.envs import libero_tasks
 from flip_rl.errors import InputError
 from flip_rl.evaluation.closed_loop import EPISODES_FILE, read_episode_log
 from flip_rl.metrics.value import MIN_ROLLOUTS_PER_CLASS
@@ -111,8 +112,6 @@ def rollout_frames(rollout: Rollout, view: int, image_size: int) -> torch.Tensor
 
 def task_instruction(task: str) -> str:
     """The language instruction of a LIBERO task key ``"suite/id"``."""
-    from flip_rl.envs import libero_tasks
-
     suite, _, task_id = task.rpartition("/")
     return libero_tasks.get_task(suite, int(task_id)).language
 
