@@ -61,7 +61,7 @@ from torchrl.envs.utils import step_mdp
 from tqdm.auto import tqdm
 
 from flip_rl.agents.agent import REPLANNED, ActingAgent
-from flip_rl.checkpoint import CheckpointError, read_meta, tensors_crc
+from flip_rl.checkpoint import tensors_crc
 from flip_rl.config import FlipConfig
 from flip_rl.data.language import make_language_encoder
 from flip_rl.data.schema import ACTION, FIXTURE_POSE, PIXELS, PIXELS_RENDERED, SIM_STATE
@@ -71,6 +71,7 @@ from flip_rl.envs.libero import RANDOM_PLACEMENT_BASE, make_libero_env
 from flip_rl.errors import InputError
 from flip_rl.evaluation.train_states import check_policy_train_states
 from flip_rl.io import exclusive_lock, write_text_atomic
+from flip_rl.modules.pretrained import read_provenance
 from flip_rl.planners.beam_search import BeamSearchPlanner
 from flip_rl.planners.factory import WorldShapes, load_world_model, make_world_model_env
 from flip_rl.trainers.policy import load_policy
@@ -646,13 +647,7 @@ def check_init_state_ids(
 
 def check_policy_tasks(policy_ckpt: str | Path, suite: str, tasks: Sequence[int]) -> None:
     """Refuse a policy checkpoint that records the tasks it was trained on when the eval asks for others."""
-    path = Path(policy_ckpt)
-    if (path / "ckpt" / "latest").exists():
-        path = path / "ckpt"
-    try:
-        trained = read_meta(path).get("config", {}).get("tasks")
-    except CheckpointError:
-        return  # not readable here: loading it names the problem
+    trained = read_provenance(policy_ckpt).get("tasks")
     if not trained:
         return  # written before checkpoints recorded their tasks
     asked = [f"{suite}/{int(t)}" for t in tasks]

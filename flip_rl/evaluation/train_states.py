@@ -14,9 +14,10 @@ from __future__ import annotations
 from collections.abc import Iterable, Mapping, Sequence
 from pathlib import Path
 
-from flip_rl.checkpoint import TRAIN_INIT_STATES, CheckpointError, read_meta
+from flip_rl.checkpoint import TRAIN_INIT_STATES
 from flip_rl.config import FlipConfig
 from flip_rl.errors import InputError
+from flip_rl.modules.pretrained import read_provenance
 
 LIBERO_INIT_STATES = 50  # fixed init states per LIBERO task
 
@@ -66,13 +67,7 @@ def check_train_eval_states(cfg: FlipConfig, num_init_states: int = LIBERO_INIT_
 def recorded_train_states(policy_ckpt: str | Path) -> dict[str, list[int]] | None:
     """The init states of a policy checkpoint's training demos, per task (``"libero_10/5"``), as its config
     record holds them; None where it holds none (written before the record, or demos without ids)."""
-    path = Path(policy_ckpt)
-    if (path / "ckpt" / "latest").exists():
-        path = path / "ckpt"
-    try:
-        record = read_meta(path).get("config", {}).get(TRAIN_INIT_STATES)
-    except CheckpointError:
-        return None  # not readable here: loading it names the problem
+    record = read_provenance(policy_ckpt).get(TRAIN_INIT_STATES)
     return {str(k): [int(i) for i in v] for k, v in record.items()} if isinstance(record, Mapping) else None
 
 

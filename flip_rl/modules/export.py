@@ -20,6 +20,7 @@ from flip_rl.modules.action import load_action_module
 from flip_rl.modules.autoencoder import load_autoencoder
 from flip_rl.modules.dynamics import load_dynamics_module
 from flip_rl.modules.policy import load_policy
+from flip_rl.modules.pretrained import read_provenance
 from flip_rl.modules.value import load_value_module
 
 LOADERS: dict[str, Callable[[str | Path], nn.Module]] = {
@@ -34,12 +35,14 @@ DTYPES = {"float32": None, "float16": torch.float16, "bfloat16": torch.bfloat16}
 
 def export_module(module: str, ckpt: str | Path, out: str | Path, dtype: str = "float32") -> Path:
     """Load ``module``'s checkpoint ``ckpt`` (a run dir, its ``ckpt/``, a ``step_*`` dir or a pretrained
-    dir) and write its weights to the pretrained directory ``out`` in ``dtype``; returns ``out``."""
+    dir) and write its weights to the pretrained directory ``out`` in ``dtype``, with the tasks and training
+    init states the checkpoint records; returns ``out``."""
     if module not in LOADERS:
         raise InputError(f"export: module {module!r}; expected one of {sorted(LOADERS)}")
     if dtype not in DTYPES:
         raise InputError(f"export: dtype {dtype!r}; expected one of {sorted(DTYPES)}")
-    return LOADERS[module](ckpt).save_pretrained(out, dtype=DTYPES[dtype])
+    record = read_provenance(ckpt)
+    return LOADERS[module](ckpt).save_pretrained(out, dtype=DTYPES[dtype], provenance=record)
 
 
 def cli_export(args: argparse.Namespace) -> int:

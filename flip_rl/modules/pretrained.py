@@ -29,6 +29,7 @@ import torch
 from torch import nn
 
 from flip_rl.checkpoint import (
+    PROVENANCE_KEYS,
     WEIGHTS,
     CheckpointError,
     checkpoint_dir,
@@ -115,6 +116,17 @@ def resolve_source(path: str | Path, what: str = "checkpoint") -> PretrainedSour
     )
 
 
+def read_provenance(path: str | Path) -> dict[str, Any]:
+    """What a checkpoint or pretrained directory records of its training data (``tasks``,
+    ``train_init_states``: :data:`~flip_rl.checkpoint.PROVENANCE_KEYS`); {} where it records none or is not
+    readable here (loading it names the problem)."""
+    try:
+        config = resolve_source(path).config
+    except CheckpointError:
+        return {}
+    return {k: config[k] for k in PROVENANCE_KEYS if k in config}
+
+
 def load_weights(module: nn.Module, source: PretrainedSource) -> None:
     """Load ``source``'s weights into ``module`` (a checkpoint's EMA weights); a missing, damaged or
     mismatched weights file is a :class:`CheckpointError` naming it."""
@@ -184,12 +196,18 @@ class Pretrained:
         load_weights(module, source)
         return module.to(device).eval()
 
-    def save_pretrained(self, directory: str | Path, dtype: torch.dtype | None = None) -> Path:
+    def save_pretrained(
+        self,
+        directory: str | Path,
+        dtype: torch.dtype | None = None,
+        provenance: dict[str, Any] | None = None,
+    ) -> Path:
         """Write ``directory/{weights.safetensors, config.json}`` atomically (the directory appears or is
         replaced whole); returns it. An existing directory that is not a pretrained one is refused.
         ``dtype`` (e.g. ``torch.float16``): the float32 tensors are stored in it (half the bytes; float64
         ones, such as normaliser statistics, stay); :meth:`from_pretrained` loads them into the module's own
-        dtype."""
+        dtype. ``provenance``: a training record whose ``tasks`` / ``train_init_states`` the directory keeps
+        (:func:`read_provenance`), so that evaluation can refuse other tasks and the training states."""
         if not isinstance(self, nn.Module):
             raise TypeError(f"{type(self).__name__}.save_pretrained: not a torch module")
         directory = Path(directory)
@@ -202,7 +220,10 @@ class Pretrained:
             "format": FORMAT,
             "version": VERSION,
             "class": type(self).__name__,
-            "config": self.pretrained_config(),
+            "config": {
+                **self.pretrained_config(),
+                **{k: v for k, v in (provenance or {}).items() if k in PROVENANCE_KEYS},
+            },
         }
         tensors = module_tensors(self)
         if dtype is not None:

@@ -11,9 +11,11 @@ from flip_rl.checkpoint import WEIGHTS, CheckpointManager, read_weights
 from flip_rl.cli import main as cli_main
 from flip_rl.config import PolicyConfig
 from flip_rl.errors import InputError
+from flip_rl.evaluation.closed_loop import check_policy_tasks
+from flip_rl.evaluation.train_states import recorded_train_states
 from flip_rl.modules.export import export_module
 from flip_rl.modules.policy import PlanConditionedDiffusionPolicy, PolicyDims, load_policy
-from flip_rl.modules.pretrained import CONFIG
+from flip_rl.modules.pretrained import CONFIG, read_provenance
 from flip_rl.testing.samples import make_synthetic_sample
 from flip_rl.trainers.policy import architecture
 
@@ -84,3 +86,21 @@ def test_export_writes_a_checkpoints_ema_weights_without_optimizer_state(tmp_pat
         cli_main(["export", "policy", "--ckpt", str(tmp_path / "nothing"), "--out", str(tmp_path / "y")]) == 2
     )
     assert "nothing" in capsys.readouterr().err
+
+
+def test_export_keeps_the_tasks_and_training_states_evaluation_checks(tmp_path):
+    policy = _policy()
+    record = {
+        **architecture(policy),
+        "tasks": ["libero_10/5"],
+        "train_init_states": {"libero_10/5": [1000001]},
+    }
+    CheckpointManager(tmp_path / "run" / "ckpt", config=record).save(1, {"model": policy, "ema": policy})
+    out = export_module("policy", tmp_path / "run", tmp_path / "out", "float16")
+    assert read_provenance(out) == {"tasks": ["libero_10/5"], "train_init_states": {"libero_10/5": [1000001]}}
+    assert recorded_train_states(out) == {"libero_10/5": [1000001]}
+    check_policy_tasks(out, "libero_10", [5])
+    with pytest.raises(InputError, match="trained on task"):
+        check_policy_tasks(out, "libero_10", [0])
+    assert read_provenance(policy.save_pretrained(tmp_path / "plain")) == {}
+    assert read_provenance(tmp_path / "nothing") == {}
