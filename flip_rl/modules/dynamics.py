@@ -539,8 +539,10 @@ class VideoGenerator(nn.Module):
             generator = [g for g in generator for _ in range(self.views)]  # one per folded row
         for t in scheduler.timesteps:
             model_in = scheduler.scale_model_input(x, t)
+            # index_select, not [t]: a tensor index is read back to the host on some devices
+            alpha_bar = alphas_cumprod.index_select(0, t.reshape(1).to(device, torch.long))[0]
             out = self._denoise(
-                model_in, t, hist, lang, view, pts, vis, guidance_scale, learned, warped, alphas_cumprod[t]
+                model_in, t, hist, lang, view, pts, vis, guidance_scale, learned, warped, alpha_bar
             )
             x = _scheduler_step(scheduler, out, t, x, generator)
         return unfold_views(self.finish_sample(x, hist, warped), self.views)
