@@ -501,6 +501,12 @@ class EvalConfig:
     # outcomes as "every_step", 4× fewer renders at h = 2, n_action_steps = 8) or "every_step". With
     # "agent", episode videos show the planning steps only (one frame per chunk, played in real time)
     render: str = "agent"
+    # True: at each planning call of an agent acting on world-model plans, the oracle planner (the scripted
+    # expert's continuation, as eval.planner = "oracle") plans too without acting, and the episode records
+    # the world-model plan's error against it (flow ADE px, video PSNR) and its video shows both plans
+    # (flip_rl/evaluation/plan_compare.py). Needs workers = 1 and a PlanExpert task; the ladder applies it to
+    # its world-model (flip_*) rows only. Outcomes do not depend on it
+    compare_oracle: bool = False
 
 
 @dataclass

@@ -33,6 +33,7 @@ the other rows (the closed-loop evaluator with ``eval.workers > 1``).
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import torch
@@ -74,6 +75,11 @@ class ActingAgent(TensorDictModuleBase):
         grid: query grid side (K = grid²); default: the policy's number of points.
         record_plans: keep each plan (flow V×L×K×2, video L×V×3×H×W of the first replanning row, that
             ``"row"``) in ``plan_log`` (for episode videos; cleared by the caller).
+
+    ``plan_hook`` (default None): called as ``plan_hook(model_td, step)`` after each planning call with the
+    model TensorDict (history, query points, plan and chunk) and the agent call index; a dict it returns is
+    added to that call's ``plan_log`` entry. It runs outside the planning / control timers and must leave
+    ``model_td`` and the RNGs alone (e.g. :class:`~flip_rl.evaluation.plan_compare.OracleComparison`).
     """
 
     def __init__(
@@ -129,6 +135,7 @@ class ActingAgent(TensorDictModuleBase):
         self._language_cache: dict[str, torch.Tensor] = {}
         self.record_plans = record_plans
         self.plan_log: list[dict[str, Any]] = []
+        self.plan_hook: Callable[[TensorDictBase, int], dict[str, Any] | None] | None = None
         self.reset()
         self._row_noise: dict[int, dict[str, Any]] = {}  # row → its generator, planner seed state, seconds
 
@@ -337,12 +344,14 @@ class ActingAgent(TensorDictModuleBase):
         self._left[rows] = self.n_action_steps
         self.plan_calls += 1
         self.plan_steps.append(self.calls)
+        extra = self.plan_hook(model_td, self.calls) if self.plan_hook is not None else None
         if self.record_plans and self.needs_plan:
             entry = {"step": self.calls, "row": int(rows.nonzero()[0, 0])}
             for name, key in (("flow", self.policy.flow_key), ("video", self.policy.video_key)):
                 value = model_td.get(key, None)
                 if value is not None:
                     entry[name] = value[0].cpu()
+            entry.update(extra or {})
             self.plan_log.append(entry)
         self.last_plan = model_td
         return planning, control

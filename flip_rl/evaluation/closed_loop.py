@@ -31,6 +31,11 @@ episode's row alone from a ``torch.Generator`` seeded ``cfg.seed + offset`` and 
 so an episode's outcome does not depend on the worker count, nor on the episodes running beside it
 (for policies and planners whose only randomness is that noise).
 
+Oracle comparison. With ``eval.compare_oracle`` (one worker, world-model plans) the oracle planner plans
+beside the agent at each of its planning calls without acting (:mod:`flip_rl.evaluation.plan_compare`): each
+episode's record gets the world-model plans' error against the oracle's (``plan_vs_oracle``) and its video
+three panels (what happened, the FLIP plan, the oracle plan). Outcomes do not depend on it.
+
 Resume. With an ``out_dir``, every finished episode is appended (one fsynced JSON line) to
 ``out_dir/episodes.jsonl`` as soon as it ends; its first line records the setting (policy weights,
 variant, DDIM steps, task(s), init-state offset, step limit, env and planner settings). A rerun with
@@ -67,13 +72,16 @@ from flip_rl.data.language import make_language_encoder
 from flip_rl.data.schema import ACTION, FIXTURE_POSE, PIXELS, PIXELS_RENDERED, SIM_STATE
 from flip_rl.data.spec import DataSpec
 from flip_rl.envs import libero_tasks
+from flip_rl.envs.experts import make_expert
 from flip_rl.envs.libero import RANDOM_PLACEMENT_BASE, make_libero_env
 from flip_rl.errors import InputError
+from flip_rl.evaluation.plan_compare import OracleComparison, make_oracle_planner, pool_plan_errors
 from flip_rl.evaluation.train_states import check_policy_train_states
 from flip_rl.io import exclusive_lock, write_text_atomic
 from flip_rl.modules.pretrained import read_provenance
 from flip_rl.planners.beam_search import BeamSearchPlanner
 from flip_rl.planners.factory import WorldShapes, load_world_model, make_world_model_env
+from flip_rl.planners.oracle import check_oracle_tasks
 from flip_rl.trainers.policy import load_policy
 from flip_rl.viz.media import frame_to_hwc, write_mp4
 from flip_rl.viz.plan_video import draw_tracks
@@ -273,6 +281,18 @@ def make_agent_env(
     return AgentEnv(env, InitTracker())
 
 
+def plan_panel(plan: dict[str, Any], j: int, scale: int, tracks: bool = True) -> np.ndarray:
+    """Frame ``j`` of a plan's video (its first view, ``scale``× upscaled) under its flow tracks up to ``j``
+    (drawn when ``tracks`` and the plan has a flow): one column of :func:`episode_frames`. ``plan``: a
+    ``plan_log`` entry, ``{"video": L×V×3×H×W, "flow": V×L×K×2 px (optional)}``."""
+    video, flow = plan["video"], plan.get("flow")
+    j = min(j, video.shape[0] - 1)
+    img = frame_to_hwc(video[j, 0], scale)
+    if tracks and flow is not None:
+        draw_tracks(img, flow[0].transpose(0, 1), j, scale)
+    return img
+
+
 def episode_frames(
     traj, agent: ActingAgent, scale: int = 2, plans: Sequence[dict[str, Any]] | None = None
 ) -> list[np.ndarray]:
@@ -280,7 +300,11 @@ def episode_frames(
     and (when the plan has flows) the same plan frame under its flow tracks (the dots of a whole grid would
     hide the plan if drawn on the only copy). ``plans``: the episode's plans (default ``agent.plan_log``).
     A trajectory with unrendered steps (``("obs","rendered")`` False) gives its planning steps' frames only
-    (:func:`video_fps`)."""
+    (:func:`video_fps`).
+
+    Plans compared with the oracle's (``eval.compare_oracle``: entries with an ``"oracle"`` plan,
+    :mod:`flip_rl.evaluation.plan_compare`) give three panels instead: what happened (the camera views), the
+    world-model (FLIP) plan under its tracks, the oracle plan under its tracks (:func:`plan_panel` each)."""
     pixels = traj.get(PIXELS)  # T×V×3×H×W
     replanned = traj.get(REPLANNED).reshape(-1).tolist()
     every_step = _every_step_rendered(traj)
@@ -294,12 +318,13 @@ def episode_frames(
             continue
         cols = [frame_to_hwc(pixels[t, v], scale) for v in range(pixels.shape[1])]
         if 0 <= plan_i < len(plans) and "video" in plans[plan_i]:
-            video, flow = plans[plan_i]["video"], plans[plan_i].get("flow")
-            j = min(since, video.shape[0] - 1)
-            img = frame_to_hwc(video[j, 0], scale)
-            cols.append(img)
-            if flow is not None:
-                cols.append(draw_tracks(img.copy(), flow[0].transpose(0, 1), j, scale))
+            plan = plans[plan_i]
+            if "oracle" in plan:
+                cols += [plan_panel(plan, since, scale), plan_panel(plan["oracle"], since, scale)]
+            else:
+                cols.append(plan_panel(plan, since, scale, tracks=False))
+                if plan.get("flow") is not None:
+                    cols.append(plan_panel(plan, since, scale))
         frames.append(np.concatenate(cols, axis=1))
         since += 1
     return frames
@@ -687,6 +712,35 @@ def check_workers(workers: Any) -> int:
     return workers
 
 
+def check_one_worker(workers: Any, what: str) -> int:
+    """``eval.workers`` (:func:`check_workers`) when it is 1, else an :class:`InputError`: ``what`` (e.g.
+    ``"eval.planner=oracle"``) plans in this process for one env."""
+    workers = check_workers(workers)
+    if workers != 1:
+        raise InputError(f"{what} plans in this process for one env: eval.workers must be 1, got {workers!r}")
+    return workers
+
+
+def check_compare_oracle(cfg: FlipConfig, agent: ActingAgent | None = None) -> None:
+    """Refuse ``eval.compare_oracle`` where there is no world-model plan to compare, or more than one env:
+    ``eval.planner`` other than ``world_model``, an ``agent`` whose policy takes no plan (once it is known),
+    ``eval.workers`` > 1 (:func:`check_one_worker`)."""
+    if not cfg.eval.compare_oracle:
+        return
+    if cfg.eval.planner != "world_model":
+        raise InputError(
+            f"eval.compare_oracle compares world-model plans with the oracle's, but eval.planner="
+            f"{cfg.eval.planner!r}; expected world_model (or eval.compare_oracle=false)"
+        )
+    if agent is not None and not agent.needs_plan:
+        raise InputError(
+            f"eval.compare_oracle compares world-model plans with the oracle's, but policy variant "
+            f"{agent.policy.cfg.variant!r} takes no plan; expected an f, v or fv policy (or "
+            "eval.compare_oracle=false)"
+        )
+    check_one_worker(cfg.eval.workers, "eval.compare_oracle")
+
+
 def _run_tasks(
     cfg: FlipConfig,
     agent: ActingAgent,
@@ -698,10 +752,13 @@ def _run_tasks(
     make_env: Callable[[int, list[int]], Any],
     record: Callable[[dict[str, Any]], None] | None,
     workers: int = 1,
+    compare: OracleComparison | None = None,
 ) -> dict[str, list[dict[str, Any]]]:
     """Per task, the episodes of its ``wanted`` init states: those in ``done`` (an earlier run's), then
     the rest run here (one env per task, closed after; ``workers`` > 1: that many env processes, with
-    ``make_env`` picklable), each passed to ``record`` as it ends."""
+    ``make_env`` picklable), each passed to ``record`` as it ends. ``compare``: the agent's plan hook
+    comparing its plans with the oracle's (one worker; its envs attached by ``make_env``), whose
+    ``plan_vs_oracle`` goes into each episode's result."""
     per_task: dict[str, list[dict[str, Any]]] = {}
     for task_id in tasks:
         key = f"{suite}/{task_id}"
@@ -727,9 +784,16 @@ def _run_tasks(
                 torch.manual_seed(policy_seed)
                 if hasattr(agent.planner, "reset_seed"):
                     agent.planner.reset_seed(planner_seed)
+                if compare is not None:
+                    compare.clear()
 
             def on_episode(result: dict[str, Any], key: str = key) -> None:
                 result["task"] = key
+                if compare is not None:  # the oracle's time is no part of the episode's
+                    result["plan_vs_oracle"] = compare.episode_record()
+                    result["compare_seconds"] = compare.seconds
+                    result["seconds"] -= compare.seconds
+                    result["env_seconds"] -= compare.seconds
                 if record is not None:
                     record(result)
 
@@ -779,6 +843,7 @@ def evaluate_closed_loop(
     make_env: Callable[[int, list[int]], Any] | None = None,
     num_init_states: Callable[[int], int] | None = None,
     init_state_ids: Mapping[int, Sequence[int]] | None = None,
+    oracle: Any = None,
 ) -> dict[str, Any]:
     """Success of the agent on ``tasks`` of ``suite`` (defaults from ``cfg.env`` / ``cfg.eval``), one
     episode per init state ``init_state_offset, ..., init_state_offset + episodes - 1`` of each task, or
@@ -791,6 +856,12 @@ def evaluate_closed_loop(
     and ``out_dir/closed_loop.json`` (the pooled result) and the episode videos are written.
     ``make_env(task_id, init_state_ids)`` and ``num_init_states(task_id)`` replace LIBERO's (tests; with
     ``cfg.eval.workers > 1``, ``make_env`` must be picklable and build an :class:`AgentEnv`).
+
+    With ``cfg.eval.compare_oracle`` (one worker, world-model plans) the oracle planner plans beside the agent
+    at each of its planning calls without acting (:mod:`flip_rl.evaluation.plan_compare`): each episode's
+    record gets ``plan_vs_oracle``, the result its pooled means, the videos the oracle plan's panel.
+    ``oracle`` replaces the :class:`~flip_rl.planners.oracle.OraclePlanner` built for it (tests); its
+    ``expert_factory`` (default LIBERO's scripted experts) is checked first (:func:`check_oracle_tasks`).
     """
     suite = suite or cfg.env.suite
     tasks = [int(t) for t in (cfg.env.tasks if tasks is None else tasks)]
@@ -800,6 +871,9 @@ def evaluate_closed_loop(
     offset = int(cfg.eval.init_state_offset)
     workers = check_workers(cfg.eval.workers)
     check_render(cfg.eval.render)
+    check_compare_oracle(cfg)
+    if cfg.eval.compare_oracle:
+        check_oracle_tasks(suite, tasks, getattr(oracle, "expert_factory", make_expert))
     count = num_init_states or _libero_init_state_count(suite)
     if init_state_ids is None:
         check_init_states(suite, tasks, episodes, offset, count)
@@ -817,6 +891,13 @@ def evaluate_closed_loop(
     agent.record_plans = video_dir is not None
     if make_env is None:
         make_env = functools.partial(libero_agent_env, cfg, suite, agent.policy.dims.image_size, offset)
+    compare = None
+    if cfg.eval.compare_oracle:
+        check_compare_oracle(cfg, agent)
+        built = oracle is None
+        compare = OracleComparison(make_oracle_planner(cfg, agent.policy.dims) if built else oracle)
+        make_env = compare.wrap_make_env(make_env)
+        agent.plan_hook = compare
 
     threads = torch.get_num_threads()
     if cfg.policy.acting_threads > 0 and str(cfg.device).startswith("cpu"):
@@ -824,7 +905,9 @@ def evaluate_closed_loop(
     done: list[dict[str, Any]] = []
     try:
         if out is None:
-            per_task = _run_tasks(cfg, agent, suite, tasks, wanted, video_dir, [], make_env, None, workers)
+            per_task = _run_tasks(
+                cfg, agent, suite, tasks, wanted, video_dir, [], make_env, None, workers, compare
+            )
         else:
             out.mkdir(parents=True, exist_ok=True)
             log = out / EPISODES_FILE
@@ -834,6 +917,7 @@ def evaluate_closed_loop(
                     "policy_ckpt": str(policy_ckpt),
                     "workers": workers,  # not a setting: outcomes do not depend on it
                     "render": cfg.eval.render,  # nor on this
+                    "compare_oracle": bool(cfg.eval.compare_oracle),  # nor on this
                     "started": time.strftime("%Y-%m-%d %H:%M:%S UTC", time.gmtime()),
                 }
                 done = open_episode_log(log, setting, info, restart=restart)
@@ -848,9 +932,14 @@ def evaluate_closed_loop(
                     make_env,
                     lambda r: append_line(log, r),
                     workers,
+                    compare,
                 )
     finally:
         torch.set_num_threads(threads)
+        if compare is not None:
+            agent.plan_hook = None
+            if built:
+                compare.oracle.close()
     pooled = {id(r) for r in done}
     result = {
         "variant": agent.policy.cfg.variant,
@@ -867,6 +956,9 @@ def evaluate_closed_loop(
         **summarize(per_task),
         "per_episode": per_task,
     }
+    compared = pool_plan_errors(r for rs in per_task.values() for r in rs)
+    if compared is not None:  # episodes compared with the oracle's plans (eval.compare_oracle)
+        result["plan_vs_oracle"] = compared
     if out is not None:
         write_text_atomic(out / "closed_loop.json", json.dumps(result, indent=2))
     return result

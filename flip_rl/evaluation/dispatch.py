@@ -20,9 +20,10 @@ from flip_rl.agents.agent import ActingAgent
 from flip_rl.config import FlipConfig
 from flip_rl.data.language import make_language_encoder
 from flip_rl.errors import InputError
-from flip_rl.evaluation.closed_loop import evaluate_closed_loop, make_agent_env
+from flip_rl.evaluation.closed_loop import check_one_worker, evaluate_closed_loop, make_agent_env
+from flip_rl.evaluation.plan_compare import make_oracle_planner
 from flip_rl.evaluation.value_rollouts import rollout_scorer
-from flip_rl.planners.oracle import OraclePlanner, OracleRecorder
+from flip_rl.planners.oracle import attach_recorded
 from flip_rl.trainers import dispatch
 from flip_rl.trainers import policy as policy_trainer
 from flip_rl.trainers import value as value_trainer
@@ -62,15 +63,7 @@ def make_oracle_agent(cfg: FlipConfig, policy_ckpt: str | Path) -> ActingAgent:
         raise InputError(
             f"eval.planner=oracle: policy variant {policy.cfg.variant!r} takes no plan (use f, v or fv)"
         )
-    dims = policy.dims
-    planner = OraclePlanner(
-        image_size=dims.image_size,
-        views=cfg.env.views,
-        horizon=dims.plan_horizon,
-        depth_tolerance=cfg.annotate.depth_tolerance,
-        depth_tolerance_rel=cfg.annotate.depth_tolerance_rel,
-        antialias=cfg.env.antialias,
-    )
+    planner = make_oracle_planner(cfg, policy.dims)
     encoder_name = getattr(policy, "language_encoder_name", None) or cfg.data.language_encoder
     return ActingAgent(
         policy,
@@ -86,10 +79,7 @@ def evaluate_with_oracle_plans(
     """:func:`~flip_rl.evaluation.closed_loop.evaluate_closed_loop` with :func:`make_oracle_agent`: each task's
     env gets the planner attached and an :class:`~flip_rl.planners.oracle.OracleRecorder` (one env at a time:
     ``eval.workers`` must be 1). ``kwargs`` go to the closed loop (``suite``, ``tasks``, ``episodes``)."""
-    if cfg.eval.workers != 1:
-        raise InputError(
-            f"eval.planner=oracle plans in this process for one env: eval.workers must be 1, got {cfg.eval.workers!r}"
-        )
+    check_one_worker(cfg.eval.workers, "eval.planner=oracle")
     agent = make_oracle_agent(cfg, policy_ckpt)
     planner = agent.planner
     suite = kwargs.get("suite") or cfg.env.suite
@@ -104,9 +94,7 @@ def evaluate_with_oracle_plans(
             init_state_ids,
             render=cfg.eval.render,
         )
-        planner.attach(env.base_env)
-        env.append_transform(OracleRecorder(planner))
-        return env
+        return attach_recorded(planner, env)
 
     try:
         return evaluate_closed_loop(

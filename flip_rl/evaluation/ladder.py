@@ -12,6 +12,10 @@ the same LIBERO init states, ``cfg.ladder.episodes_per_task`` episodes per task,
                                   (``eval.planner=world_model``; ``planner.use_value`` of the row)
     dp, train_state_dp            the dp policy, no planner
 
+With ``eval.compare_oracle`` (one worker) the world-model rows also plan with the oracle at each planning call,
+without acting on it: their episodes record the world-model plans' error against the oracle's (the table's
+"plan ADE vs oracle" column) and their videos show both plans (:mod:`flip_rl.evaluation.plan_compare`).
+
 The policy of variant ``v`` is ``run_dir/policy_<v>/ckpt``. ``eval`` rows start at the init states
 ``eval.init_state_offset`` on; ``train`` rows at those the policy's training demos (the store's ``train``
 split, ``run_dir/<data.store>``) started from, fixed ids or random placements. The finished table is
@@ -30,15 +34,15 @@ from flip_rl.config import FlipConfig, config_to_dict
 from flip_rl.data.store import ClipStore
 from flip_rl.envs.experts import make_expert
 from flip_rl.envs.experts.base import ScriptedExpert
-from flip_rl.envs.experts.plan_expert import PlanExpert
 from flip_rl.errors import InputError
-from flip_rl.evaluation.closed_loop import evaluate_closed_loop
+from flip_rl.evaluation.closed_loop import check_compare_oracle, evaluate_closed_loop
 from flip_rl.evaluation.dispatch import evaluate_with_oracle_plans
 from flip_rl.evaluation.expert_eval import evaluate_expert
 from flip_rl.evaluation.ladder_rows import LADDER_ROWS, LadderRow, get_row, ordered_rows, row_variants
 from flip_rl.evaluation.ladder_table import ladder_markdown, ladder_summary
 from flip_rl.evaluation.policy_diagnostics import demo_init_state_id
 from flip_rl.io import write_text_atomic
+from flip_rl.planners.oracle import check_oracle_tasks
 from flip_rl.trainers.policy import labelled_episodes
 
 __all__ = [
@@ -59,6 +63,8 @@ __all__ = [
 
 LADDER_DIR = "ladder"
 ROW_FILE = "row.json"  # in a row's folder once all its episodes are in: what the row was asked for
+# eval settings that change no outcome: left out of a row's request (a finished row is not run again for them)
+NO_OUTCOME_FIELDS = ("workers", "video", "compare_oracle")
 
 
 def row_config(cfg: FlipConfig, row: LadderRow) -> FlipConfig:
@@ -133,28 +139,6 @@ def row_init_state_ids(
     )
 
 
-def check_oracle_tasks(
-    suite: str, tasks: Sequence[int], expert_factory: Callable[[str, int], ScriptedExpert] = make_expert
-) -> None:
-    """Refuse an oracle row for a task whose expert cannot be restarted mid-episode.
-
-    The oracle (:mod:`flip_rl.planners.oracle`) forks the expert at each replanning state by starting a fresh
-    one at the episode's first state and replaying the recorded states: that takes a
-    :class:`~flip_rl.envs.experts.plan_expert.PlanExpert`, whose plan is a generator driven by the scene it
-    reads. All ten LIBERO-10 experts are (``SkillSequenceExpert``), so on LIBERO-10 every task passes; a
-    suite or task without a scripted expert, or with another kind of expert, raises :class:`InputError`."""
-    for task_id in tasks:
-        try:
-            expert = expert_factory(suite, int(task_id))
-        except (InputError, NotImplementedError) as e:
-            raise InputError(f"oracle plans for {suite}/{task_id} need its scripted expert: {e}") from None
-        if not isinstance(expert, PlanExpert):
-            raise InputError(
-                f"oracle plans for {suite}/{task_id}: its expert {type(expert).__name__} is no PlanExpert, so "
-                "it cannot be restarted mid-episode (the oracle replays a fresh expert up to each state)"
-            )
-
-
 def _open_store(cfg: FlipConfig, run_dir: Path) -> Callable[[], Any]:
     def open_store() -> Any:
         path = run_dir / cfg.data.store
@@ -180,9 +164,16 @@ def evaluate_row(
 
     ``episodes`` per task (default ``cfg.ladder.episodes_per_task``); ``store``: the store of the ``train``
     rows' demos (default ``run_dir/<data.store>``); ``expert_factory``: the oracle rows' expert check
-    (:func:`check_oracle_tasks`). ``kwargs`` go to the evaluator (``make_env``, ``num_init_states``, ``agent``:
-    fakes in tests)."""
+    (:func:`check_oracle_tasks`). ``kwargs`` go to the evaluator (``make_env``, ``num_init_states``, ``agent``,
+    ``oracle``: fakes in tests). ``eval.compare_oracle`` is for the world-model rows only (an
+    :class:`InputError` for another row; :func:`run_ladder` turns it off for them)."""
     row = get_row(row) if isinstance(row, str) else row
+    if cfg.eval.compare_oracle and row.planner != "world_model":
+        raise InputError(
+            f"ladder row {row.name!r}: eval.compare_oracle compares world-model plans with the oracle's, but "
+            f"this row plans with {row.planner!r}; expected a world_model row "
+            f"({', '.join(n for n, r in LADDER_ROWS.items() if r.planner == 'world_model')})"
+        )
     run_dir = Path(run_dir)
     episodes = int(cfg.ladder.episodes_per_task if episodes is None else episodes)
     rcfg = row_config(cfg, row)
@@ -208,8 +199,8 @@ def evaluate_row(
 
 def row_request(cfg: FlipConfig, row: LadderRow, run_dir: str | Path, episodes: int) -> dict[str, Any]:
     """What a finished row was asked for (its ``row.json``): the row, episodes per task, the env, eval and
-    planner settings of its config (less the worker count and videos, which change no outcome) and the
-    policy checkpoint's latest step. A row asked for the same again is skipped."""
+    planner settings of its config (less the worker count, videos and ``compare_oracle``, which change no
+    outcome) and the policy checkpoint's latest step. A row asked for the same again is skipped."""
     rcfg = row_config(cfg, row)
     latest = Path(run_dir) / f"policy_{row.variant}" / "ckpt" / "latest"
     return json.loads(
@@ -218,7 +209,7 @@ def row_request(cfg: FlipConfig, row: LadderRow, run_dir: str | Path, episodes: 
                 "row": row.name,
                 "episodes_per_task": int(episodes),
                 "env": config_to_dict(rcfg.env),
-                "eval": {k: v for k, v in config_to_dict(rcfg.eval).items() if k not in ("workers", "video")},
+                "eval": {k: v for k, v in config_to_dict(rcfg.eval).items() if k not in NO_OUTCOME_FIELDS},
                 "planner": config_to_dict(rcfg.planner),
                 "policy_ckpt": latest.read_text().strip() if latest.exists() else None,
             }
@@ -240,6 +231,7 @@ def run_ladder(
 
     A row whose ``row.json`` records this request (:func:`row_request`) is finished and skipped; an
     interrupted one continues its episode log. Every row's policy checkpoint is checked before any row runs.
+    ``eval.compare_oracle`` applies to the world-model (``flip_*``) rows, its one-worker need checked first.
     ``row_kwargs[name]``: extra :func:`evaluate_row` arguments."""
     run_dir = Path(run_dir)
     names = list(cfg.ladder.rows if rows is None else rows)
@@ -258,6 +250,10 @@ def run_ladder(
     for row in todo:
         if row.variant is not None and row.name not in finished:
             policy_ckpt(run_dir, row)  # a missing checkpoint: refused before hours of other rows
+            if row.planner == "world_model":
+                check_compare_oracle(row_config(cfg, row))
+    uncompared = copy.deepcopy(cfg)
+    uncompared.eval.compare_oracle = False
     evaluated, skipped = [], []
     for row in todo:
         out = ladder_dir / row.name
@@ -266,7 +262,12 @@ def run_ladder(
             skipped.append(row.name)
             continue
         result = evaluate_row(
-            cfg, row, run_dir, out, episodes=episodes, **(row_kwargs or {}).get(row.name, {})
+            cfg if row.planner == "world_model" else uncompared,
+            row,
+            run_dir,
+            out,
+            episodes=episodes,
+            **(row_kwargs or {}).get(row.name, {}),
         )
         write_text_atomic(done, json.dumps({"request": request, "episodes": result["episodes"]}, indent=2))
         evaluated.append(row.name)

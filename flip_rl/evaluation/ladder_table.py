@@ -24,6 +24,7 @@ from typing import Any
 
 from flip_rl.evaluation.closed_loop import EPISODES_FILE, read_episode_log, summarize, wilson_interval
 from flip_rl.evaluation.ladder_rows import LadderRow
+from flip_rl.evaluation.plan_compare import pool_plan_errors
 
 RESULT_FILE = "closed_loop.json"
 # header fields that differ between the runs a row pools on purpose
@@ -177,8 +178,10 @@ def _rate_record(episodes: list[dict[str, Any]]) -> dict[str, Any]:
 
 def ladder_row_summary(row: LadderRow, per_task: dict[str, list[dict[str, Any]]]) -> dict[str, Any]:
     """One ladder row as JSON: what acts and isolates, per task and over all tasks the episodes, successes,
-    success rate with its Wilson 95 % interval and mean length (steps), and the time split (``seconds`` per
-    part, and ``shares`` of the episodes' wall time: planner / policy / simulator)."""
+    success rate with its Wilson 95 % interval and mean length (steps), the time split (``seconds`` per
+    part, and ``shares`` of the episodes' wall time: planner / policy / simulator), and ``plan_vs_oracle``:
+    the plan error against the oracle's pooled over the episodes that recorded it
+    (``eval.compare_oracle``, :func:`~flip_rl.evaluation.plan_compare.pool_plan_errors`; None without)."""
     every = [r for rs in per_task.values() for r in rs]
     total = sum(r.get("seconds", 0.0) for r in every)
     seconds = {part: sum(r.get(key, 0.0) for r in every) for part, key in TIME_PARTS.items()}
@@ -194,6 +197,7 @@ def ladder_row_summary(row: LadderRow, per_task: dict[str, list[dict[str, Any]]]
             task: sorted(int(r["init_state"]) for r in rs if r.get("init_state") is not None)
             for task, rs in per_task.items()
         },
+        "plan_vs_oracle": pool_plan_errors(every),
     }
 
 
@@ -216,12 +220,35 @@ def _percent_cell(record: dict[str, Any]) -> str:
     return f"{record['successes']}/{record['episodes']} = {100 * record['success_rate']:.0f} % [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
-LADDER_COLUMNS = ("what acts", "isolates", "mean length", "time planner / policy / simulator")
+LADDER_COLUMNS = (
+    "what acts",
+    "isolates",
+    "mean length",
+    "time planner / policy / simulator",
+    "plan ADE vs oracle (px)",
+    "plan PSNR vs oracle (dB)",
+)
+
+
+def _plan_error_cells(pooled: dict[str, Any] | None) -> list[str]:
+    """The plan-error cells of a row: ADE (px; over the oracle's moving points in brackets) and PSNR (dB);
+    blank for a row without them (no world-model plans, or not compared)."""
+    if not pooled:
+        return ["", ""]
+
+    def num(value: float | None, digits: int) -> str:
+        return "n/a" if value is None else f"{value:.{digits}f}"
+
+    ade = num(pooled["ade_px"], 2)
+    if pooled.get("ade_moving_px") is not None:
+        ade += f" (moving {num(pooled['ade_moving_px'], 2)})"
+    return [ade, num(pooled["psnr_db"], 1)]
 
 
 def ladder_markdown(summary: dict[str, Any]) -> str:
     """The markdown table of a :func:`ladder_summary`: one line per row, each task's success with its Wilson
-    95 % interval, all tasks pooled, the mean episode length (steps) and the time split (% of wall time)."""
+    95 % interval, all tasks pooled, the mean episode length (steps), the time split (% of wall time) and,
+    for rows compared with the oracle's plans, their plan error (blank for the others)."""
     tasks = summary["tasks"]
     head = ["row", *(f"{t} success [95% CI]" for t in tasks), "all tasks [95% CI]", *LADDER_COLUMNS]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
@@ -244,6 +271,7 @@ def ladder_markdown(summary: dict[str, Any]) -> str:
             r["isolates"],
             length,
             split,
+            *_plan_error_cells(r.get("plan_vs_oracle")),
         ]
         lines.append("| " + " | ".join(cells) + " |")
     for variant, info in sorted(summary.get("policies", {}).items()):

@@ -44,6 +44,7 @@ from flip_rl.annotate.sim_tracker import record_scene, track_scene
 from flip_rl.data.schema import FLOW_VISIBLE, PLAN_FLOW, PLAN_VIDEO, QUERY_POINTS
 from flip_rl.envs.experts import make_expert
 from flip_rl.envs.experts.base import ScriptedExpert
+from flip_rl.envs.experts.plan_expert import PlanExpert
 from flip_rl.envs.fixtures import fixture_poses, set_fixture_poses
 from flip_rl.envs.libero import make_libero_env
 from flip_rl.envs.rendering import render_context_for_this_thread
@@ -303,6 +304,14 @@ class OraclePlanner(TensorDictModuleBase):
         return tensordict
 
 
+def attach_recorded(planner: OraclePlanner, env: Any) -> Any:
+    """``env`` (a ``TransformedEnv`` over the real env, e.g. an ``AgentEnv``) with ``planner`` attached to its
+    base env and an :class:`OracleRecorder` appended: the planner then plans for ``env``'s episodes."""
+    planner.attach(env.base_env)
+    env.append_transform(OracleRecorder(planner))
+    return env
+
+
 class OracleRecorder(Transform):
     """Env transform recording each reset and step of the env its :class:`OraclePlanner` is attached to."""
 
@@ -317,3 +326,26 @@ class OracleRecorder(Transform):
     def _step(self, tensordict: TensorDictBase, next_tensordict: TensorDictBase) -> TensorDictBase:
         self.planner.observe(new_episode=False)
         return next_tensordict
+
+
+def check_oracle_tasks(
+    suite: str, tasks: Sequence[int], expert_factory: Callable[[str, int], ScriptedExpert] = make_expert
+) -> None:
+    """Refuse oracle plans (an oracle ladder row, or ``eval.compare_oracle``) for a task whose expert cannot
+    be restarted mid-episode.
+
+    The oracle (:class:`OraclePlanner`) forks the expert at each replanning state by starting a fresh
+    one at the episode's first state and replaying the recorded states: that takes a
+    :class:`~flip_rl.envs.experts.plan_expert.PlanExpert`, whose plan is a generator driven by the scene it
+    reads. All ten LIBERO-10 experts are (``SkillSequenceExpert``), so on LIBERO-10 every task passes; a
+    suite or task without a scripted expert, or with another kind of expert, raises :class:`InputError`."""
+    for task_id in tasks:
+        try:
+            expert = expert_factory(suite, int(task_id))
+        except (InputError, NotImplementedError) as e:
+            raise InputError(f"oracle plans for {suite}/{task_id} need its scripted expert: {e}") from None
+        if not isinstance(expert, PlanExpert):
+            raise InputError(
+                f"oracle plans for {suite}/{task_id}: its expert {type(expert).__name__} is no PlanExpert, so "
+                "it cannot be restarted mid-episode (the oracle replays a fresh expert up to each state)"
+            )
