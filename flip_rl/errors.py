@@ -9,3 +9,8 @@ class InputError(ValueError):
 
 class BusyError(InputError):
     """Another process holds the exclusive writer lock of a store, and the caller asked not to wait."""
+
+
+class PartialEpisodeError(InputError):
+    """A collected trajectory is not one whole episode (a head or tail missing, frames lost or mixed), so it
+    must not be written as a demo; the message names the task, the init state and what was wrong."""

@@ -44,6 +44,9 @@ EPISODE = "episode"
 STEP = "step"
 DONE = ("next", "done")
 SUCCESS = "success"
+INIT_STATE_ID = "init_state_id"  # 1 int64, the env's init state of this episode (flip_rl.envs.libero)
+STEP_COUNT = "step_count"  # 1 int64, steps since the episode's reset (TorchRL's StepCounter; 0 at the reset)
+TRAJ_IDS = ("collector", "traj_ids")  # int64, the TorchRL collector's trajectory id of each step
 
 HISTORY_PIXELS = ("history", "pixels")
 HISTORY_PROPRIO = ("history", "proprio")

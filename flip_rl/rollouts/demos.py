@@ -25,20 +25,25 @@ import h5py
 import torch
 from tensordict import TensorDict, TensorDictBase
 from tensordict.nn import TensorDictModule
-from torchrl.collectors import Collector, MultiAsyncCollector
+from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.envs import StepCounter, TransformedEnv
 from tqdm import tqdm
 
 from flip_rl.config import CollectConfig, EnvConfig, load_config
 from flip_rl.data.hdf5 import append_libero_hdf5, demo_names, episode_from_rows, libero_header
 from flip_rl.data.schema import (
     ACTION,
+    DONE,
     EXPERT_ACTION,
     EXPERT_EXECUTED_ACTION,
     FIXTURE_POSE,
+    INIT_STATE_ID,
     PIXELS,
     PROPRIO,
     SIM_STATE,
+    STEP_COUNT,
     SUCCESS,
+    TRAJ_IDS,
 )
 from flip_rl.envs.experts import make_expert
 from flip_rl.envs.experts.base import ScriptedExpert
@@ -46,7 +51,7 @@ from flip_rl.envs.fixtures import fixture_names, xml_with_fixture_poses
 from flip_rl.envs.libero import RANDOM_PLACEMENT_BASE, make_libero_env
 from flip_rl.envs.libero_tasks import get_task, init_states
 from flip_rl.envs.replay import StateRenderer
-from flip_rl.errors import InputError
+from flip_rl.errors import InputError, PartialEpisodeError
 from flip_rl.io import remove_stale_temporaries
 from flip_rl.rollouts.ray_backend import check_backend, make_ray_collector, require_ray
 
@@ -81,7 +86,9 @@ def expert_action_policy(noisy: bool = False) -> TensorDictModule:
 
 @dataclass
 class ExpertEnvFactory:
-    """Builds a camera-less LIBERO env with the task's scripted expert inside, starting at ``init_state_ids``.
+    """Builds a camera-less LIBERO env with the task's scripted expert inside, starting at ``init_state_ids``,
+    with TorchRL's ``StepCounter`` (``"step_count"``: 0 at each reset), by which :func:`check_whole_episode`
+    tells a whole episode from a part of one.
 
     Picklable, so TorchRL's multi-process collectors can build one per worker.
     """
@@ -118,7 +125,100 @@ class ExpertEnvFactory:
         for index, (state, pose) in (self.start_states or {}).items():
             env.register_start_state(index, state, pose)
         env.set_init_state_sequence(self.init_state_ids)
-        return env
+        return with_step_count(env)
+
+
+def with_step_count(env: Any) -> TransformedEnv:
+    """``env`` with TorchRL's ``StepCounter`` writing :data:`~flip_rl.data.schema.STEP_COUNT` (no step limit)."""
+    return TransformedEnv(env, StepCounter(step_count_key=STEP_COUNT))
+
+
+def make_episode_collector(
+    env_factories: Sequence[Callable[[], Any]],
+    policy: Any,
+    *,
+    frames_per_batch: int,
+    backend: str = "mp",
+) -> Any:
+    """A TorchRL collector over ``env_factories`` (one env each) that yields one whole episode per batch
+    (``trajs_per_batch=1``, ``traj_format="cat"``), until the caller stops iterating.
+
+    One factory: a ``Collector`` in this process. Several: a ``MultiSyncCollector``, one process per factory.
+    Not the ``MultiAsyncCollector``: its workers keep collecting while the caller handles a batch, and
+    torchrl 0.15's worker drops the batch it could not hand over within a second (``_runner.py``: a
+    ``queue.Full`` on its one-slot queue, then it collects the next one), so a caller that renders and writes
+    each episode loses frames, and the trajectories assembled from the rest are tails or have holes. The
+    synchronous workers collect a batch only when asked. ``backend="ray"``: TorchRL's ``RayCollector``
+    (:mod:`flip_rl.rollouts.ray_backend`).
+    """
+    if backend == "ray":
+        return make_ray_collector(env_factories, policy, frames_per_batch=frames_per_batch)
+    kwargs = dict(frames_per_batch=frames_per_batch, total_frames=-1, trajs_per_batch=1, traj_format="cat")
+    if len(env_factories) == 1:
+        return Collector(env_factories[0](), policy, auto_register_policy_transforms=False, **kwargs)
+    # the policy comes from a factory in each worker: a stateless policy has no weights to sync, and the
+    # SharedMemWeightSyncScheme TorchRL makes for an nn.Module policy outlives shutdown(); its __del__ at
+    # interpreter exit starts a queue thread and hangs the process (torchrl 0.15)
+    return MultiSyncCollector(
+        list(env_factories), policy_factory=_PolicyFactory(policy), cat_results="stack", **kwargs
+    )
+
+
+@dataclass
+class _PolicyFactory:
+    """Hands each collector worker (a pickled copy of) a policy that has no weights to sync."""
+
+    policy: Any
+
+    def __call__(self) -> Any:
+        return self.policy
+
+
+def check_whole_episode(traj: TensorDictBase, task: str) -> None:
+    """Raise a :class:`~flip_rl.errors.PartialEpisodeError` unless ``traj`` (flat, T steps, as the collector
+    yields it) is one whole episode: one collector trajectory and one init state, steps 0 .. T-1 counted
+    from its reset (``"step_count"``), and done at its last step and nowhere before."""
+    if traj.batch_dims != 1 or traj.batch_size[0] == 0:
+        raise PartialEpisodeError(
+            f"{task}: collected trajectory of shape {tuple(traj.batch_size)}; expected T >= 1 steps"
+        )
+    t = traj.batch_size[0]
+    ids = traj.get(INIT_STATE_ID).reshape(t)
+    problems = []
+    if (ids != ids[0]).any():
+        problems.append(f"it holds rows of init states {sorted(set(ids.tolist()))}")
+    traj_ids = traj.get(TRAJ_IDS, None)
+    if traj_ids is not None and (traj_ids.reshape(t) != traj_ids.reshape(t)[0]).any():
+        problems.append(
+            f"it holds rows of collector trajectories {sorted(set(traj_ids.reshape(t).tolist()))}"
+        )
+    steps = traj.get(STEP_COUNT, None)
+    if steps is None:
+        problems.append(
+            f"it has no {STEP_COUNT!r} entry (the env needs TorchRL's StepCounter: with_step_count)"
+        )
+    else:
+        steps = steps.reshape(t)
+        if int(steps[0]) != 0:
+            problems.append(f"it starts at step {int(steps[0])}, not at its reset (its head is missing)")
+        jumps = (steps[1:] != steps[:-1] + 1).nonzero().reshape(-1)
+        if len(jumps):
+            i = int(jumps[0]) + 1
+            problems.append(
+                f"its steps jump from {int(steps[i - 1])} to {int(steps[i])} at row {i} (frames are missing)"
+            )
+    done = traj.get(DONE).reshape(t)
+    if not bool(done[-1]):
+        problems.append("its last step is not done (its tail is missing)")
+    early = done[:-1].nonzero().reshape(-1)
+    if len(early):
+        problems.append(f"it is done at row {int(early[0])}, before its last row (several episodes)")
+    if problems:
+        raise PartialEpisodeError(
+            f"{task}: init state {int(ids[0])}: the collected trajectory of {t} steps is not one whole episode: "
+            + "; ".join(problems)
+            + "; it was not written (the episodes written before it are kept)"
+        )
 
 
 def _default_expert_factory(suite: str, task_id: int) -> ScriptedExpert:
@@ -194,10 +294,12 @@ def collect_task(
     expert from these states instead of LIBERO's init states, each tried once and without settle steps (e.g.
     states a policy reached, mid-motion: :mod:`flip_rl.rollouts.recovery`).
 
-    ``workers > 1`` runs that many env processes through TorchRL's ``MultiAsyncCollector`` (each with
-    its own share of the init states); ``collect_cfg.backend="ray"`` runs ``workers`` Ray actors through
-    TorchRL's ``RayCollector`` instead (:mod:`flip_rl.rollouts.ray_backend`). Episodes are re-rendered
-    and written here, in this process.
+    ``workers > 1`` runs that many env processes through TorchRL's ``MultiSyncCollector`` (each with
+    its own share of the init states; :func:`make_episode_collector`); ``collect_cfg.backend="ray"`` runs
+    ``workers`` Ray actors through TorchRL's ``RayCollector`` instead (:mod:`flip_rl.rollouts.ray_backend`).
+    Episodes are re-rendered and written here, in this process. Each trajectory is checked to be one whole
+    episode before it is written (:func:`check_whole_episode`: a :class:`~flip_rl.errors.PartialEpisodeError`
+    otherwise, the files keeping what was written before).
     """
     env_cfg = env_cfg or EnvConfig()
     collect_cfg = collect_cfg or CollectConfig()
@@ -266,25 +368,9 @@ def collect_task(
         )
         for k in range(min(max(1, workers), len(candidates)))
     ]
-    collector_kwargs = dict(
-        frames_per_batch=collect_cfg.frames_per_batch,
-        total_frames=-1,
-        trajs_per_batch=1,
-        traj_format="cat",
+    collector = make_episode_collector(
+        factories, expert_action_policy(noisy), frames_per_batch=collect_cfg.frames_per_batch, backend=backend
     )
-    if backend == "ray":
-        collector = make_ray_collector(
-            factories, expert_action_policy(noisy), frames_per_batch=collect_cfg.frames_per_batch
-        )
-    elif len(factories) == 1:
-        collector = Collector(
-            factories[0](),
-            expert_action_policy(noisy),
-            auto_register_policy_transforms=False,
-            **collector_kwargs,
-        )
-    else:
-        collector = MultiAsyncCollector(factories, expert_action_policy(noisy), **collector_kwargs)
     summary["collector"] = type(collector).__name__
     renderer = StateRenderer(suite, task_id, image_size=image_size, views=views, antialias=env_cfg.antialias)
     info = _problem_info(task.bddl_file)
@@ -304,7 +390,8 @@ def collect_task(
     )
     try:
         for traj in collector:
-            init_id = int(traj.get("init_state_id")[0].item())
+            check_whole_episode(traj, task.name)  # never write a part of an episode
+            init_id = int(traj.get(INIT_STATE_ID)[0].item())
             if init_id in seen:  # a worker that ran out of init states started its list again
                 continue
             seen.add(init_id)
