@@ -49,3 +49,46 @@ def test_a_shipped_policy_loads_records_its_task_and_acts(path):
         actions = policy.sample(td, generator=torch.Generator().manual_seed(0))
     assert actions.shape == (2, dims.action_horizon, dims.action_dim)
     assert torch.isfinite(actions).all()
+
+
+WORLD_MODELS = sorted(p.parent.parent for p in ROOT.glob("*/action/" + CONFIG))
+
+
+def test_every_shipped_world_model_has_its_three_modules():
+    assert WORLD_MODELS, f"no world model under {ROOT}"
+    for root in WORLD_MODELS:
+        for name in ("action", "dynamics", "value"):
+            doc = json.loads((root / name / CONFIG).read_text())
+            assert doc["weights_dtype"] == "float16", f"{root / name}: {doc['weights_dtype']}"
+
+
+@pytest.mark.parametrize("root", WORLD_MODELS, ids=lambda p: p.name)
+def test_a_shipped_world_model_plans_for_its_fv_policy(root):
+    from flip_rl.config import load_config
+    from flip_rl.data.schema import HISTORY_PIXELS, LANGUAGE_EMBEDDING, PLAN_FLOW, PLAN_VIDEO
+    from flip_rl.data.spec import DataSpec
+    from flip_rl.planners.beam_search import BeamSearchPlanner
+    from flip_rl.planners.factory import WorldShapes, load_world_model, make_world_model_env
+
+    policy = PlanConditionedDiffusionPolicy.from_pretrained(root / "policy_fv")
+    dims = policy.dims
+    shapes = WorldShapes.from_spec(DataSpec.from_policy_dims(dims, "shipped policy_fv"))
+    cfg = load_config("tiny", ["planner.num_inference_steps=2"])
+    world_model = load_world_model(root, cfg.planner)
+    start = make_synthetic_sample(
+        1,
+        history=dims.history,
+        horizon=dims.plan_horizon,
+        views=dims.views,
+        image_size=dims.image_size,
+        grid=int(dims.num_points**0.5),
+        embedding_dim=dims.embedding_dim,
+        proprio_dim=dims.proprio_dim,
+    )[0].select(HISTORY_PIXELS, LANGUAGE_EMBEDDING)
+    env = make_world_model_env(world_model, shapes, start=start)
+    with torch.no_grad():
+        plan = BeamSearchPlanner(env, cfg.planner)(env.reset())
+    flow, video = plan.get(PLAN_FLOW), plan.get(PLAN_VIDEO)
+    assert flow.shape[-4:] == (dims.views, dims.plan_horizon, dims.num_points, 2)
+    assert torch.isfinite(flow).all()
+    assert video.dtype == torch.uint8 and video.shape[-3:] == (3, dims.image_size, dims.image_size)
