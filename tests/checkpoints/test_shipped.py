@@ -20,6 +20,21 @@ POLICIES = sorted(p.parent for p in ROOT.glob("*/policy_*/" + CONFIG))
 MAX_MB = 40  # the shipped checkpoints together
 
 
+def sample_for(dims, batch: int):
+    """A synthetic model-sample batch of ``batch`` rows in the shapes of a policy's ``dims``."""
+    return make_synthetic_sample(
+        batch,
+        history=dims.history,
+        horizon=dims.plan_horizon,
+        views=dims.views,
+        image_size=dims.image_size,
+        grid=int(dims.num_points**0.5),
+        embedding_dim=dims.embedding_dim,
+        proprio_dim=dims.proprio_dim,
+        action_horizon=dims.action_horizon,
+    )
+
+
 def test_there_are_shipped_policies_within_the_size_budget():
     assert POLICIES, f"no policy under {ROOT}"
     total = sum(f.stat().st_size for f in ROOT.rglob("*") if f.is_file()) / 2**20
@@ -34,17 +49,7 @@ def test_a_shipped_policy_loads_records_its_task_and_acts(path):
     assert provenance["tasks"] and provenance["train_init_states"]
     policy = PlanConditionedDiffusionPolicy.from_pretrained(path)
     dims = policy.dims
-    td = make_synthetic_sample(
-        2,
-        history=dims.history,
-        horizon=dims.plan_horizon,
-        views=dims.views,
-        image_size=dims.image_size,
-        grid=int(dims.num_points**0.5),
-        embedding_dim=dims.embedding_dim,
-        proprio_dim=dims.proprio_dim,
-        action_horizon=dims.action_horizon,
-    )
+    td = sample_for(dims, 2)
     with torch.no_grad():
         actions = policy.sample(td, generator=torch.Generator().manual_seed(0))
     assert actions.shape == (2, dims.action_horizon, dims.action_dim)
@@ -75,16 +80,7 @@ def test_a_shipped_world_model_plans_for_its_fv_policy(root):
     shapes = WorldShapes.from_spec(DataSpec.from_policy_dims(dims, "shipped policy_fv"))
     cfg = load_config("tiny", ["planner.num_inference_steps=2"])
     world_model = load_world_model(root, cfg.planner)
-    start = make_synthetic_sample(
-        1,
-        history=dims.history,
-        horizon=dims.plan_horizon,
-        views=dims.views,
-        image_size=dims.image_size,
-        grid=int(dims.num_points**0.5),
-        embedding_dim=dims.embedding_dim,
-        proprio_dim=dims.proprio_dim,
-    )[0].select(HISTORY_PIXELS, LANGUAGE_EMBEDDING)
+    start = sample_for(dims, 1)[0].select(HISTORY_PIXELS, LANGUAGE_EMBEDDING)
     env = make_world_model_env(world_model, shapes, start=start)
     with torch.no_grad():
         plan = BeamSearchPlanner(env, cfg.planner)(env.reset())

@@ -11,31 +11,16 @@ from libero.libero.envs.env_wrapper import ControlEnv
 from flip_rl.config import CollectConfig, EnvConfig
 from flip_rl.data.hdf5 import load_episodes, validate_libero_hdf5
 from flip_rl.data.schema import PIXELS
-from flip_rl.envs.experts.base import ScriptedExpert
 from flip_rl.rollouts.demos import ExpertEnvFactory, collect_demos, expert_action_policy
+
+from .stand_in_expert import DescendingExpert
 
 TASK = "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"
 SIZE = 16
 
 
-class StandInExpert(ScriptedExpert):
+class StandInExpert(DescendingExpert):
     """Moves the arm down a little; 'succeeds' (see the patched check_success) on even init states."""
-
-    def __init__(self, task_name: str):
-        super().__init__(task_name)
-        self.steps = 0
-
-    def reset(self, env):
-        super().reset(env)
-        self.steps = 0
-
-    def act(self, obs):
-        self.steps += 1
-        return np.array([0.0, 0.0, -0.3, 0.0, 0.0, 0.0, -1.0])
-
-    @property
-    def finished(self) -> bool:
-        return self.steps >= 6
 
 
 def test_expert_inside_the_env_drives_a_plain_policy():

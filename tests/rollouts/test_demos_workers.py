@@ -23,7 +23,6 @@ from torchrl.envs import EnvBase
 from flip_rl.config import CollectConfig, EnvConfig
 from flip_rl.data.hdf5 import validate_libero_hdf5
 from flip_rl.data.schema import INIT_STATE_ID, PROPRIO, STEP_COUNT, TRAJ_IDS
-from flip_rl.envs.experts.base import ScriptedExpert
 from flip_rl.errors import PartialEpisodeError
 from flip_rl.rollouts import demos
 from flip_rl.rollouts.demos import (
@@ -33,6 +32,8 @@ from flip_rl.rollouts.demos import (
     make_episode_collector,
     with_step_count,
 )
+
+from .stand_in_expert import DescendingExpert
 
 TASK = "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"
 
@@ -185,24 +186,10 @@ def test_whole_episode_check_names_mixed_trajectory_ids_and_a_missing_step_count
         check_whole_episode(_whole_episode().exclude(STEP_COUNT), "stand-in")
 
 
-class StandInExpert(ScriptedExpert):
+class StandInExpert(DescendingExpert):
     """Moves the arm down a little; finished after 3 steps (then the episode ends: a failure)."""
 
-    def __init__(self, task_name: str):
-        super().__init__(task_name)
-        self.steps = 0
-
-    def reset(self, env):
-        super().reset(env)
-        self.steps = 0
-
-    def act(self, obs):
-        self.steps += 1
-        return np.array([0.0, 0.0, -0.3, 0.0, 0.0, 0.0, -1.0])
-
-    @property
-    def finished(self) -> bool:
-        return self.steps >= 3
+    steps_to_finish = 3
 
 
 def test_collect_task_refuses_a_partial_episode_and_keeps_what_was_written(tmp_path, monkeypatch):

@@ -9,11 +9,12 @@ from libero.libero.envs.env_wrapper import ControlEnv
 
 from flip_rl.config import CollectConfig, EnvConfig
 from flip_rl.data.schema import FIXTURE_POSE, SIM_STATE
-from flip_rl.envs.experts.base import ScriptedExpert
 from flip_rl.envs.libero import START_STATE_BASE, make_libero_env
 from flip_rl.errors import InputError
 from flip_rl.rollouts.demos import collect_task
 from flip_rl.rollouts.recovery import first_lift_step, parse_ids, takeover_steps
+
+from .stand_in_expert import DescendingExpert
 
 TASK = "LIVING_ROOM_SCENE2_put_both_the_alphabet_soup_and_the_tomato_sauce_in_the_basket"
 
@@ -88,20 +89,10 @@ def test_first_lift_step_finds_the_first_raised_object():
     assert first_lift_step("libero_10", 0, lifted, tolerance=0.1) == len(states)
 
 
-class StepExpert(ScriptedExpert):
+class StepExpert(DescendingExpert):
     """Moves the arm down; done after 5 steps."""
 
-    def reset(self, env):
-        super().reset(env)
-        self.steps = 0
-
-    def act(self, obs):
-        self.steps += 1
-        return np.array([0.0, 0.0, -0.3, 0.0, 0.0, 0.0, -1.0])
-
-    @property
-    def finished(self) -> bool:
-        return self.steps >= 5
+    steps_to_finish = 5
 
 
 def test_the_expert_continues_from_each_start_state(tmp_path, monkeypatch):
