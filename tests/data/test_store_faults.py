@@ -64,8 +64,14 @@ def _assert_holds(path: Path, expected: dict[str, int]) -> ClipStore:
 def test_concurrent_writers_keep_every_episode_exactly_once(tmp_path, writers):
     path = tmp_path / "store"
     _new_store(path)
-    procs = [_start(path, "append", f"w{k}", 3) for k in range(writers)]
-    assert [p.wait(timeout=300) for p in procs] == [0] * writers
+    procs = [_start(path, "append", f"w{k}", 3, stderr=subprocess.PIPE) for k in range(writers)]
+    errors = [p.communicate(timeout=300)[1].decode(errors="replace") for p in procs]
+    failed = {
+        f"w{k}": err[-2000:]
+        for k, (p, err) in enumerate(zip(procs, errors, strict=True))
+        if p.returncode != 0
+    }
+    assert not failed, f"writers exited with an error: {failed}"
     store = _assert_holds(path, {f"w{k}": 3 for k in range(writers)})
     assert len(store.tasks) == writers and store.rows_dir.name != "rows"  # it grew, under the lock
 
