@@ -492,6 +492,11 @@ class EvalConfig:
     # world model) or "oracle" (the scripted expert's continuation in a shadow simulator, exact tracks and
     # frames: flip_rl.planners.oracle; needs workers = 1)
     planner: str = "world_model"
+    # which scripted expert continues from the current state in an oracle plan: "restart" (a fresh expert
+    # there, its skills resuming from what the scene shows: a held object is carried on, a placed one
+    # skipped) or "lockstep" (the expert of the episode's first state, replayed to the current state:
+    # its phase follows its own schedule, not the policy's progress). flip_rl/planners/oracle.py
+    oracle_continuation: str = "restart"
     # True lets the closed loop start from init states the training demos were collected from (refused
     # otherwise: flip_rl/evaluation/train_states.py); for diagnostics only, such as dp on its own training
     # states ("train-state dp")

@@ -49,7 +49,8 @@ ERROR_KEYS = ("ade_px", "ade_moving_px", "psnr_db")
 
 def make_oracle_planner(cfg: FlipConfig, dims: Any) -> OraclePlanner:
     """The oracle planner for a policy of ``dims`` (its image size and plan horizon), the config's views and
-    the annotation's tracking tolerances (``cfg.annotate``), anti-aliased as ``cfg.env.antialias``."""
+    the annotation's tracking tolerances (``cfg.annotate``), anti-aliased as ``cfg.env.antialias``, continued as
+    ``cfg.eval.oracle_continuation``."""
     return OraclePlanner(
         image_size=dims.image_size,
         views=cfg.env.views,
@@ -57,6 +58,7 @@ def make_oracle_planner(cfg: FlipConfig, dims: Any) -> OraclePlanner:
         depth_tolerance=cfg.annotate.depth_tolerance,
         depth_tolerance_rel=cfg.annotate.depth_tolerance_rel,
         antialias=cfg.env.antialias,
+        continuation=cfg.eval.oracle_continuation,
     )
 
 

@@ -11,14 +11,20 @@ for that rollout (:mod:`flip_rl.annotate.sim_tracker`, :mod:`flip_rl.data.clips`
 where s_T is the real env's current state. Steps past the expert's end (or the task's success, where a demo
 ends) repeat the last state, as the clip store pads.
 
-Forking. A :class:`~flip_rl.envs.experts.plan_expert.PlanExpert` is a generator that reads the scene live
-(its phase is where the generator stands): it cannot be copied, and a fresh one started mid-episode restarts
-its plan (e.g. opens the gripper on a held object). So the planner keeps it in lockstep by replay: an
-:class:`OracleRecorder` on the real env records every state of the episode (with the simulator state that
-the flattened state lacks: MuJoCo's warm start and controls, the gripper's integrated command, the arm
-controller's goal orientation), and each call restarts a fresh expert in the shadow at the episode's first
-state and feeds it the recorded states 0 .. T-1 before the rollout from s_T. Replaying costs ~T expert
-calls per plan (no physics); the real env is only read.
+Forking. An :class:`OracleRecorder` on the real env records every state of the episode (with the simulator
+state that the flattened state lacks: MuJoCo's warm start and controls, the gripper's integrated command, the
+arm controller's goal orientation); the real env is only read. A
+:class:`~flip_rl.envs.experts.plan_expert.PlanExpert` is a generator that reads the scene live (its phase is
+where the generator stands) and cannot be copied, so the expert that continues from s_T is one of:
+
+- ``continuation="restart"`` (default): a fresh expert started in the shadow at s_T. Its skills resume from
+  what the scene shows (:mod:`flip_rl.envs.experts.libero_10`): a skill whose goal already holds is skipped,
+  an object already in the hand is carried to its placement without a new grasp. It continues from whatever
+  state the policy reached, as a demonstrator taking over would.
+- ``continuation="lockstep"``: the expert of the episode's first state, fed the recorded states 0 .. T-1
+  before the rollout from s_T (~T expert calls per plan, no physics). Its phase follows its own schedule,
+  not the policy's progress: where the policy moved otherwise, its plan may retry a grasp the policy made
+  or stop (the expert finished) while the task is not done.
 
     planner = OraclePlanner("libero_10", 5, image_size=32, views=views, horizon=8)
     env = make_agent_env(...)                    # the real env (a FlipLiberoEnv under transforms)
@@ -50,6 +56,8 @@ from flip_rl.envs.libero import make_libero_env
 from flip_rl.envs.rendering import render_context_for_this_thread
 from flip_rl.envs.replay import StateRenderer
 from flip_rl.errors import InputError
+
+CONTINUATIONS = ("restart", "lockstep")
 
 
 @dataclass
@@ -122,6 +130,7 @@ class OracleSettings:
     depth_tolerance: float
     depth_tolerance_rel: float
     antialias: bool
+    continuation: str
 
 
 class OraclePlanner(TensorDictModuleBase):
@@ -136,6 +145,8 @@ class OraclePlanner(TensorDictModuleBase):
         antialias: render the video plan anti-aliased (as envs with ``env.antialias``); the tracks always
             use exact (aliased) depth.
         expert_factory: ``(suite, task_id) → ScriptedExpert`` (default: :func:`flip_rl.envs.experts.make_expert`).
+        continuation: ``"restart"`` or ``"lockstep"``: which expert continues from the current state (module
+            docstring, "Forking").
     """
 
     def __init__(
@@ -150,10 +161,16 @@ class OraclePlanner(TensorDictModuleBase):
         depth_tolerance_rel: float = 0.02,
         antialias: bool = False,
         expert_factory: Callable[[str, int], ScriptedExpert] = make_expert,
+        continuation: str = "restart",
     ) -> None:
         super().__init__()
         if int(horizon) < 1:
             raise InputError(f"OraclePlanner: horizon={horizon}; expected >= 1")
+        if continuation not in CONTINUATIONS:
+            raise InputError(
+                f"OraclePlanner: continuation={continuation!r}; expected one of {list(CONTINUATIONS)}"
+            )
+        self.continuation = continuation
         self.image_size, self.views, self.horizon = int(image_size), tuple(views), int(horizon)
         self.depth_tolerance, self.depth_tolerance_rel = float(depth_tolerance), float(depth_tolerance_rel)
         self.antialias = bool(antialias)
@@ -167,6 +184,7 @@ class OraclePlanner(TensorDictModuleBase):
             self.depth_tolerance,
             self.depth_tolerance_rel,
             self.antialias,
+            self.continuation,
         )
         self.task: tuple[str, int] | None = None
         self.shadow: Any = None
@@ -233,12 +251,16 @@ class OraclePlanner(TensorDictModuleBase):
             raise InputError("OraclePlanner: the episode record is empty (no reset was recorded)")
         raw = self.shadow.raw_env
         set_fixture_poses(raw.sim.model, record.fixture_pose)
-        load_snapshot(raw, record.steps[0])
         expert = self.expert_factory(*self.task)
-        expert.reset(raw)
-        for snap in record.steps[:-1]:  # the lockstep expert's calls at s_0 .. s_T-1
-            expert.act(load_snapshot(raw, snap))
-        obs = load_snapshot(raw, record.steps[-1])
+        if self.continuation == "restart":
+            obs = load_snapshot(raw, record.steps[-1])
+            expert.reset(raw)
+        else:
+            load_snapshot(raw, record.steps[0])
+            expert.reset(raw)
+            for snap in record.steps[:-1]:  # the lockstep expert's calls at s_0 .. s_T-1
+                expert.act(load_snapshot(raw, snap))
+            obs = load_snapshot(raw, record.steps[-1])
         states = [record.steps[-1].state]
         stopped = bool(raw.check_success())
         raw.env.timestep, raw.env.done = 0, False  # robosuite's own horizon never ends a rollout

@@ -127,14 +127,76 @@ def annotation(demo):
         renderer.close()
 
 
-@pytest.mark.parametrize("t", [0, 30, 60])
-def test_the_oracle_plan_at_a_demo_state_is_that_demos_future(demo, annotation, t):
-    rollout = demo.planner.rollout(_at(demo, t))
+@pytest.fixture
+def continued(demo, request):
+    """The demo's planner with ``continuation`` = the test's parameter (restored after)."""
+    saved = demo.planner.continuation
+    demo.planner.continuation = request.param
+    yield demo.planner
+    demo.planner.continuation = saved
+
+
+@pytest.mark.parametrize(
+    ("continued", "t"),
+    [("lockstep", 0), ("lockstep", 30), ("lockstep", 60), ("restart", 0)],
+    indirect=["continued"],
+)
+def test_the_oracle_plan_at_a_demo_state_is_that_demos_future(demo, annotation, continued, t):
+    """The lockstep expert is the demo's own at every step; a restarted one is at the demo's first state."""
+    rollout = continued.rollout(_at(demo, t))
     np.testing.assert_array_equal(rollout, demo.states[t : t + L + 1])
-    plan = demo.planner.plan(_at(demo, t), grid_points(GRID, SIZE, SIZE).double().numpy())
+    plan = continued.plan(_at(demo, t), grid_points(GRID, SIZE, SIZE).double().numpy())
     assert torch.equal(plan[PLAN_VIDEO], demo.pixels[t + 1 : t + 1 + L])  # the env's own frames
     torch.testing.assert_close(plan[PLAN_FLOW], annotation[FLOW_POINTS][t], atol=1e-3, rtol=0)
     assert torch.equal(plan[FLOW_VISIBLE], annotation[FLOW_VISIBLE][t])
+
+
+def _eef_and_book(states: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """End-effector and book positions (T×3 each, m) along flattened states T×S of task 5."""
+    from flip_rl.envs.experts.rollout import make_state_env
+    from flip_rl.envs.experts.scene import Scene
+
+    env = make_state_env(SUITE, TASK)
+    try:
+        env.reset()
+        scene, eef, book = Scene(env), [], []
+        for state in states:
+            env.sim.set_state_from_flattened(state)
+            env.sim.forward()
+            eef.append(scene.eef_pos())
+            book.append(scene.pos("black_book_1"))
+        return np.stack(eef), np.stack(book)
+    finally:
+        env.close()
+
+
+@pytest.mark.parametrize("continued", ["restart"], indirect=True)
+def test_a_restarted_expert_plans_the_tracks_of_its_own_continuation_close_to_the_demos(demo, continued):
+    t = 10  # the hand on its way to the book
+    rollout = continued.rollout(_at(demo, t))
+    np.testing.assert_array_equal(rollout[0], demo.states[t])
+    eef, _ = _eef_and_book(rollout)
+    demo_eef, _ = _eef_and_book(demo.states[t : t + L + 1])
+    assert np.linalg.norm(eef[-1] - eef[0]) > 0.01  # it moves on
+    assert np.abs(eef - demo_eef).max() < 0.02  # along the demo's path
+    plan = continued.plan(_at(demo, t), grid_points(GRID, SIZE, SIZE).double().numpy())
+    again = continued.plan(_at(demo, t), grid_points(GRID, SIZE, SIZE).double().numpy())
+    for key in (PLAN_FLOW, PLAN_VIDEO, FLOW_VISIBLE):
+        assert torch.equal(plan[key], again[key])
+
+
+@pytest.mark.parametrize("continued", ["restart"], indirect=True)
+def test_a_restarted_expert_carries_on_with_the_book_in_the_hand(demo, continued):
+    """At the demo's last step the book is grasped and rising: the plan lifts it on, it does not let go."""
+    rollout = continued.rollout(_at(demo, DEMO_STEPS))
+    eef, book = _eef_and_book(rollout)
+    assert book[-1, 2] > book[0, 2] + 0.01  # lifted on
+    np.testing.assert_allclose(book - book[0], eef - eef[0], atol=0.01)  # moving with the hand
+
+
+def test_an_unknown_continuation_is_refused():
+    with pytest.raises(InputError, match="continuation='replay'.*restart.*lockstep"):
+        OraclePlanner(image_size=SIZE, views=VIEWS, horizon=L, continuation="replay")
 
 
 def test_planning_leaves_the_real_env_as_it_was(demo):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass
 from functools import partial
 
 import numpy as np
@@ -16,21 +17,42 @@ from flip_rl.envs.experts.motion import Actions, Motion
 from flip_rl.envs.experts.pick_place import pick_and_place
 from flip_rl.envs.experts.placements import into_region, onto_object, onto_site
 from flip_rl.envs.experts.plan_expert import PlanExpert
+from flip_rl.envs.experts.scene import Scene
 from flip_rl.envs.experts.side_entry import put_through_opening
 
-Skill = Callable[[Motion], Actions]
+Run = Callable[[Motion], Actions]
+
+
+@dataclass(frozen=True)
+class Skill:
+    """One step of a task's plan: ``run`` drives the motion; ``done`` (None: never) says from the scene that
+    the step is achieved already, and the expert then skips it when its turn comes (an expert restarted
+    mid-task, e.g. the oracle planner's, does not redo what the scene shows done)."""
+
+    run: Run
+    done: Callable[[Scene], bool] | None = None
+
+    def __call__(self, motion: Motion) -> Actions:
+        return self.run(motion)
+
+
+def placed(name: str) -> Callable[[Scene], bool]:
+    """Done test of a skill that puts ``name`` somewhere: the task's goal about it holds and it is released."""
+    return lambda s: s.goal_met(name) and not s.holds(name)
 
 
 class SkillSequenceExpert(PlanExpert):
-    """Runs ``skills`` one after the other."""
+    """Runs ``skills`` one after the other, skipping those the scene shows done when their turn comes."""
 
-    def __init__(self, task_name: str, skills: list[Skill]):
+    def __init__(self, task_name: str, skills: list[Skill | Run]):
         super().__init__(task_name)
-        self.skills = skills
+        self.skills = [s if isinstance(s, Skill) else Skill(s) for s in skills]
 
     def plan(self) -> Actions:
         for skill in self.skills:
-            yield from skill(self.motion)
+            if skill.done is not None and skill.done(self.scene):
+                continue
+            yield from skill.run(self.motion)
 
 
 def put_in(
@@ -47,16 +69,20 @@ def put_in(
     def placement(s):
         return into_region(s, region, off, palm_above_rim=palm_above_rim, held=name, spread=spread)
 
-    return lambda m: pick_and_place(m, name, placement, grasp, exclude)
+    return Skill(lambda m: pick_and_place(m, name, placement, grasp, exclude), placed(name))
 
 
 def put_on(name: str, support: str, grasp=box_grasp, exclude=()) -> Skill:
-    return lambda m: pick_and_place(m, name, lambda s: onto_object(s, support), grasp, exclude)
+    return Skill(
+        lambda m: pick_and_place(m, name, lambda s: onto_object(s, support), grasp, exclude), placed(name)
+    )
 
 
 def put_on_site(name: str, site: str, offset_xy=(0.0, 0.0), grasp=box_grasp, exclude=()) -> Skill:
     off = np.asarray(offset_xy, dtype=np.float64)
-    return lambda m: pick_and_place(m, name, lambda s: onto_site(s, site, off), grasp, exclude)
+    return Skill(
+        lambda m: pick_and_place(m, name, lambda s: onto_site(s, site, off), grasp, exclude), placed(name)
+    )
 
 
 def put_in_centred(name: str, region: str, grasp=box_grasp) -> Skill:
@@ -83,7 +109,7 @@ def put_in_centred(name: str, region: str, grasp=box_grasp) -> Skill:
 
         yield from pick_and_place(m, name, placement, grasp)
 
-    return skill
+    return Skill(skill, placed(name))
 
 
 BASKET = "basket_1_contain_region"

@@ -122,6 +122,13 @@ class Motion:
             yield self.action(self.scene.eef_pos())
         self.grip = 0.0
 
+    def finish_closing(self) -> Actions:
+        """Hold still with the gripper closing until its command is fully closed (none if it is already):
+        robosuite's command moves 0.25 per env step (``preshape``)."""
+        command = float(self.scene.task_env.robots[0].gripper.current_action[1])
+        self.grip = CLOSE
+        yield from self.hold(int(np.ceil(max(1.0 - command, 0.0) / 0.25 - 1e-6)))
+
     def open_gripper(self, steps: int = GRIPPER.open_steps) -> Actions:
         self.grip = OPEN
         yield from self.hold(steps)

@@ -17,12 +17,21 @@ APPROACH_HEIGHT = 0.08  # hover this far above the grasp before descending (m)
 TRAVEL_CLEARANCE = 0.06  # held object's bottom this far above the obstacles it crosses (m)
 LIFT_CHECK = 0.025  # the object must have risen this much after lifting, else regrasp (m)
 RETREAT_HEIGHT = 0.10
+DESCENT_COLUMN = 0.03  # within this far (m, xy) of the grasp, a hand below the approach point is descending
 
 
 def travel_height(scene: Scene, exclude: tuple[str, ...] = ()) -> float:
     """Top of the tallest object in the scene except ``exclude`` (m)."""
     tops = [scene.box(n).top for n in scene.objects() if n not in exclude]
     return max(tops) if tops else 0.0
+
+
+def in_descent(scene: Scene, grasp_pos: np.ndarray, above: np.ndarray) -> bool:
+    """True if the end-effector stands in the column above ``grasp_pos`` (within ``DESCENT_COLUMN`` m in xy),
+    between the grasp and ``above`` (the approach point): where a grasp's descent passes."""
+    eef = scene.eef_pos()
+    in_column = float(np.linalg.norm(eef[:2] - grasp_pos[:2])) < DESCENT_COLUMN
+    return in_column and grasp_pos[2] - 0.01 <= eef[2] <= above[2] - 0.01
 
 
 def pick(
@@ -37,15 +46,21 @@ def pick(
     for _attempt in range(retries + 1):
         grasp = grasp_fn(scene, name)
         above = grasp.pos + np.array([0.0, 0.0, APPROACH_HEIGHT])
-        motion.grip = OPEN
-        if scene.eef_pos()[2] < above[2] - 0.02:
-            yield from motion.lift_to(above[2])
-        # travel level, then straight down: a diagonal descent sweeps the hand through containers' rims
-        level = np.array([above[0], above[1], max(above[2], scene.eef_pos()[2])])
-        yield from motion.move(level, yaw=grasp.yaw, tol=0.015, rot_tol=0.1, max_steps=150)
-        yield from motion.move(above, tol=0.015, rot_tol=0.1, max_steps=60)
-        yield from motion.preshape(grasp.width + PRE_OPEN_MARGIN)
-        yield from motion.move(above, tol=0.005, rot_tol=0.05, max_steps=30, speed=0.5, stall=4)
+        if in_descent(scene, grasp.pos, above):
+            # started mid-descent (an expert restarted there): going back up with the fingers beside the
+            # object drags it along, so the descent goes on from here
+            motion.yaw = grasp.yaw
+            yield from motion.preshape(grasp.width + PRE_OPEN_MARGIN)
+        else:
+            motion.grip = OPEN
+            if scene.eef_pos()[2] < above[2] - 0.02:
+                yield from motion.lift_to(above[2])
+            # travel level, then straight down: a diagonal descent sweeps the hand through containers' rims
+            level = np.array([above[0], above[1], max(above[2], scene.eef_pos()[2])])
+            yield from motion.move(level, yaw=grasp.yaw, tol=0.015, rot_tol=0.1, max_steps=150)
+            yield from motion.move(above, tol=0.015, rot_tol=0.1, max_steps=60)
+            yield from motion.preshape(grasp.width + PRE_OPEN_MARGIN)
+            yield from motion.move(above, tol=0.005, rot_tol=0.05, max_steps=30, speed=0.5, stall=4)
         yield from motion.move(grasp.pos, tol=0.006, rot_tol=0.08, max_steps=80, speed=0.6, stall=6)
         z_before = scene.pos(name)[2]
         yield from motion.close_gripper()
@@ -110,7 +125,11 @@ def pick_and_place(
     grasp_fn: Callable[[Scene, str], Grasp] = box_grasp,
     exclude_from_travel: tuple[str, ...] = (),
 ) -> Actions:
-    """``pick`` then ``place``; the gripper stays closed in between."""
-    yield from pick(motion, name, grasp_fn)
+    """``pick`` then ``place``; the gripper stays closed in between. Started with ``name`` already in the
+    hand (an expert restarted mid-task), it skips ``pick``."""
+    if motion.scene.holds(name):
+        yield from motion.finish_closing()
+    else:
+        yield from pick(motion, name, grasp_fn)
     motion.grip = CLOSE
     yield from place(motion, name, placement_fn, exclude_from_travel)

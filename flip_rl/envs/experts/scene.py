@@ -106,5 +106,17 @@ class Scene:
         q = self.sim.data.qpos[robot._ref_gripper_joint_pos_indexes]
         return float(q[0] - q[1])
 
+    def holds(self, name: str) -> bool:
+        """True if both finger pads touch object ``name`` (robosuite's grasp test)."""
+        env = self.task_env
+        return bool(env._check_grasp(gripper=env.robots[0].gripper, object_geoms=env.get_object(name)))
+
+    def goal_met(self, name: str) -> bool:
+        """True if the task has goal predicates about object ``name`` (LIBERO's ``goal_state`` entries whose
+        first argument it is) and all of them hold now."""
+        env = self.task_env
+        goals = [g for g in env.parsed_problem["goal_state"] if len(g) > 1 and g[1] == name]
+        return bool(goals) and all(env._eval_predicate(g) for g in goals)
+
     def success(self) -> bool:
         return bool(self.task_env._check_success())
