@@ -125,7 +125,7 @@ class Motion:
     def finish_closing(self) -> Actions:
         """Hold still with the gripper closing until its command is fully closed (none if it is already):
         robosuite's command moves 0.25 per env step (``preshape``)."""
-        command = float(self.scene.task_env.robots[0].gripper.current_action[1])
+        command = self.scene.gripper_command()
         self.grip = CLOSE
         yield from self.hold(int(np.ceil(max(1.0 - command, 0.0) / 0.25 - 1e-6)))
 

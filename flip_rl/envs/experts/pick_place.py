@@ -17,7 +17,11 @@ APPROACH_HEIGHT = 0.08  # hover this far above the grasp before descending (m)
 TRAVEL_CLEARANCE = 0.06  # held object's bottom this far above the obstacles it crosses (m)
 LIFT_CHECK = 0.025  # the object must have risen this much after lifting, else regrasp (m)
 RETREAT_HEIGHT = 0.10
-DESCENT_COLUMN = 0.03  # within this far (m, xy) of the grasp, a hand below the approach point is descending
+# a hand below the approach point is in a grasp's descent (in_descent) within these tolerances
+DESCENT_SLACK = 0.005  # m beyond the open fingers' slack around the object, across the closing direction
+DESCENT_ALONG = 0.03  # m from the grasp along the object (the fingers' length direction)
+DESCENT_YAW = 0.15  # rad between the hand's yaw and the grasp's
+CLOSING_COMMAND = 0.5  # a gripper command above this is closing on the object (a preshape stays below)
 
 
 def travel_height(scene: Scene, exclude: tuple[str, ...] = ()) -> float:
@@ -26,12 +30,25 @@ def travel_height(scene: Scene, exclude: tuple[str, ...] = ()) -> float:
     return max(tops) if tops else 0.0
 
 
-def in_descent(scene: Scene, grasp_pos: np.ndarray, above: np.ndarray) -> bool:
-    """True if the end-effector stands in the column above ``grasp_pos`` (within ``DESCENT_COLUMN`` m in xy),
-    between the grasp and ``above`` (the approach point): where a grasp's descent passes."""
+def in_descent(scene: Scene, grasp: Grasp) -> bool:
+    """True if the hand stands where the descent to ``grasp`` passes: below the approach point, turned to the
+    grasp's yaw, within ``DESCENT_ALONG`` of the grasp along the object and the object between its fingers:
+    across the closing direction within the open fingers' slack plus ``DESCENT_SLACK``, or, fingers closing
+    (``CLOSING_COMMAND``) and held apart by more than half the grasp's width, within that half-width plus
+    ``DESCENT_SLACK``."""
     eef = scene.eef_pos()
-    in_column = float(np.linalg.norm(eef[:2] - grasp_pos[:2])) < DESCENT_COLUMN
-    return in_column and grasp_pos[2] - 0.01 <= eef[2] <= above[2] - 0.01
+    offset = eef[:2] - grasp.pos[:2]
+    closing = np.array([np.cos(grasp.yaw), np.sin(grasp.yaw)])
+    across = abs(float(offset @ closing))
+    along = abs(float(offset @ np.array([-closing[1], closing[0]])))
+    width = scene.gripper_width()
+    if scene.gripper_command() < CLOSING_COMMAND:
+        slack = max(width - grasp.width, 0.0) / 2
+    else:
+        slack = grasp.width / 2 if width > grasp.width / 2 else -1.0
+    turned = abs(nearest_symmetric_yaw(scene.eef_yaw() - grasp.yaw, reference=0.0)) < DESCENT_YAW
+    below = grasp.pos[2] - 0.01 <= eef[2] <= grasp.pos[2] + APPROACH_HEIGHT - 0.01
+    return below and turned and across <= slack + DESCENT_SLACK and along <= DESCENT_ALONG
 
 
 def pick(
@@ -46,11 +63,14 @@ def pick(
     for _attempt in range(retries + 1):
         grasp = grasp_fn(scene, name)
         above = grasp.pos + np.array([0.0, 0.0, APPROACH_HEIGHT])
-        if in_descent(scene, grasp.pos, above):
+        descend = True
+        if in_descent(scene, grasp):
             # started mid-descent (an expert restarted there): going back up with the fingers beside the
-            # object drags it along, so the descent goes on from here
+            # object drags it along, so the grasp goes on from here; fingers already closing on it close on
             motion.yaw = grasp.yaw
-            yield from motion.preshape(grasp.width + PRE_OPEN_MARGIN)
+            descend = scene.gripper_command() < CLOSING_COMMAND
+            if descend:
+                yield from motion.preshape(grasp.width + PRE_OPEN_MARGIN)
         else:
             motion.grip = OPEN
             if scene.eef_pos()[2] < above[2] - 0.02:
@@ -61,7 +81,8 @@ def pick(
             yield from motion.move(above, tol=0.015, rot_tol=0.1, max_steps=60)
             yield from motion.preshape(grasp.width + PRE_OPEN_MARGIN)
             yield from motion.move(above, tol=0.005, rot_tol=0.05, max_steps=30, speed=0.5, stall=4)
-        yield from motion.move(grasp.pos, tol=0.006, rot_tol=0.08, max_steps=80, speed=0.6, stall=6)
+        if descend:
+            yield from motion.move(grasp.pos, tol=0.006, rot_tol=0.08, max_steps=80, speed=0.6, stall=6)
         z_before = scene.pos(name)[2]
         yield from motion.close_gripper()
         yield from motion.lift_to(grasp.pos[2] + lift, max_steps=60)

@@ -106,6 +106,10 @@ class Scene:
         q = self.sim.data.qpos[robot._ref_gripper_joint_pos_indexes]
         return float(q[0] - q[1])
 
+    def gripper_command(self) -> float:
+        """robosuite's integrated gripper command, -1 (open) .. +1 (closed); it moves 0.25 per env step."""
+        return float(self.task_env.robots[0].gripper.current_action[1])
+
     def holds(self, name: str) -> bool:
         """True if both finger pads touch object ``name`` (robosuite's grasp test)."""
         env = self.task_env
