@@ -60,17 +60,37 @@ def _restart(
 
 @pytest.fixture(scope="module")
 def book_episode():
-    """Task 5 from init state 1: approach by step 20, descending by 50, grasp closing by 70, carry by 110."""
-    env, snaps, fixture_pose = _episode(5, 1, 120)
+    """Task 5 from init state 1: approach by step 20, descending by 50, grasp closing by 70, carry by 110,
+    above the caddy and lowering by 146."""
+    env, snaps, fixture_pose = _episode(5, 1, 150)
     yield env, snaps, fixture_pose
     env.close()
 
 
-@pytest.mark.parametrize("step", [20, 50, 70, 110])
+@pytest.mark.parametrize("step", [20, 50, 70, 110, 135])
 def test_an_expert_restarted_at_any_phase_of_a_pick_and_place_finishes_it(book_episode, step):
     env, snaps, fixture_pose = book_episode
     success, scene, _ = _restart(env, snaps[step], fixture_pose, 5)
     assert success and scene.goal_met("black_book_1")
+
+
+def test_an_expert_restarted_above_the_placement_lowers_from_there(book_episode):
+    """Not back up to the carry height first: a plan that climbs every time it restarts never arrives."""
+    env, snaps, fixture_pose = book_episode
+    from flip_rl.envs.fixtures import set_fixture_poses
+    from flip_rl.planners.oracle import load_snapshot
+
+    env.reset()
+    set_fixture_poses(env.sim.model, fixture_pose)
+    obs = load_snapshot(env, snaps[146])  # lowering the book into the caddy, 2 cm below the carry height
+    env.env.timestep, env.env.done = 0, False
+    expert, scene = make_expert(SUITE, 5), Scene(env)
+    expert.reset(env)
+    z0, heights = scene.eef_pos()[2], []
+    for _ in range(20):
+        obs, _, _, _ = env.step(expert.act(obs))
+        heights.append(scene.eef_pos()[2])
+    assert max(heights) < z0 + 0.015 and min(heights) < z0 - 0.01
 
 
 def test_the_scene_tells_a_held_object_and_a_met_goal(book_episode):

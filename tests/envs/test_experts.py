@@ -95,6 +95,20 @@ def test_rotation_helpers():
         assert abs(np.sin(y - yaw)) < 1e-9  # same up to a half turn
 
 
+def test_reachable_yaw_takes_the_smaller_turn_while_the_wrist_allows_it():
+    from flip_rl.envs.experts.controller import HOME_YAW, YAW_MARGIN, reachable_yaw
+
+    assert reachable_yaw(np.pi - 0.05, near=0.1) == pytest.approx(-0.05)  # not a 3-rad turn of the hand
+    assert reachable_yaw(-0.05, near=3.0) == pytest.approx(np.pi - 0.05)
+    assert reachable_yaw(1.0, near=1.2) == pytest.approx(1.0)
+    far = reachable_yaw(-0.3 - YAW_MARGIN, near=-0.2)  # past the margin: the equivalent within ±90° of home
+    assert abs(far - HOME_YAW) <= np.pi / 2 and abs(np.sin(far + 0.3 + YAW_MARGIN)) < 1e-9
+    for yaw in np.linspace(-4, 4, 17):
+        for near in np.linspace(-0.5, np.pi + 0.5, 9):
+            y = reachable_yaw(yaw, near)
+            assert abs(y - HOME_YAW) <= np.pi / 2 + YAW_MARGIN + 1e-9 and abs(np.sin(y - yaw)) < 1e-9
+
+
 def test_box_axes_and_extents():
     rot = np.array([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]])  # yaw 90°
     box = Box(center=np.array([0.1, 0.2, 0.5]), rotation=rot, half=np.array([0.05, 0.02, 0.01]))

@@ -16,6 +16,7 @@ from flip_rl.envs.experts.params import GAINS, ControllerGains
 
 DOWN = np.diag([1.0, -1.0, -1.0])
 HOME_YAW = np.pi / 2  # grip-site yaw of LIBERO's home pose; yaws are chosen within ±90° of it
+YAW_MARGIN = 0.25  # rad past ±90° from home that a turn may end at, rather than turning the hand by ~π
 
 
 def rot_z(yaw: float) -> np.ndarray:
@@ -60,6 +61,15 @@ def quat_xyzw_to_matrix(quat: np.ndarray) -> np.ndarray:
 def nearest_symmetric_yaw(yaw: float, reference: float = HOME_YAW) -> float:
     """The yaw equivalent to ``yaw`` modulo π (the gripper is symmetric) closest to ``reference``."""
     return reference + (yaw - reference + np.pi / 2) % np.pi - np.pi / 2
+
+
+def reachable_yaw(yaw: float, near: float, margin: float = YAW_MARGIN) -> float:
+    """The yaw equivalent to ``yaw`` modulo π nearest ``near`` (the smallest turn from there), if it lies
+    within 90° + ``margin`` of ``HOME_YAW``; else :func:`nearest_symmetric_yaw` of ``yaw``."""
+    turned = near + (yaw - near + np.pi / 2) % np.pi - np.pi / 2
+    if abs(turned - HOME_YAW) <= np.pi / 2 + margin:
+        return float(turned)
+    return float(nearest_symmetric_yaw(yaw))
 
 
 class EndEffectorController:

@@ -8,7 +8,7 @@ from functools import partial
 
 import numpy as np
 
-from flip_rl.envs.experts.controller import nearest_symmetric_yaw, rot_z
+from flip_rl.envs.experts.controller import reachable_yaw, rot_z
 from flip_rl.envs.experts.door import close_door
 from flip_rl.envs.experts.drawer import close_drawer
 from flip_rl.envs.experts.grasps import body_axis_grasp, bowl_rim_grasp, box_grasp, mug_rim_grasp
@@ -102,7 +102,7 @@ def put_in_centred(name: str, region: str, grasp=box_grasp) -> Skill:
             box = s.box(name)
             (narrow_yaw, _), _ = box.horizontal_axes()
             aligned = narrow_yaw if target.align_yaw is None else target.align_yaw
-            turn = nearest_symmetric_yaw(m.yaw + (aligned - narrow_yaw)) - m.yaw
+            turn = reachable_yaw(m.yaw + (aligned - narrow_yaw), near=m.yaw) - m.yaw
             origin_from_centre = (s.pos(name) - box.center)[:2]
             target.origin_xy = target.origin_xy + rot_z(turn)[:2, :2] @ origin_from_centre
             return target

@@ -13,7 +13,7 @@ import numpy as np
 from flip_rl.envs.experts.controller import (
     EndEffectorController,
     gripper_down_rotation,
-    nearest_symmetric_yaw,
+    reachable_yaw,
 )
 from flip_rl.envs.experts.params import GRIPPER
 from flip_rl.envs.experts.scene import Scene
@@ -30,7 +30,7 @@ class Motion:
         self.scene = scene
         self.controller = controller or EndEffectorController()
         self.controller.reset()
-        self.yaw = nearest_symmetric_yaw(scene.eef_yaw())
+        self.yaw = reachable_yaw(scene.eef_yaw(), near=scene.eef_yaw())  # the hand's own, where reachable
         self.grip = OPEN
         self.steps = 0
         self.tilt: np.ndarray | None = None  # optional extra rotation (3, 3) applied after the down pose

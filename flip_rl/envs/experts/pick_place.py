@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from flip_rl.envs.experts.controller import nearest_symmetric_yaw, rot_z
+from flip_rl.envs.experts.controller import nearest_symmetric_yaw, reachable_yaw, rot_z
 from flip_rl.envs.experts.grasps import PRE_OPEN_MARGIN, Grasp, box_grasp
 from flip_rl.envs.experts.motion import CLOSE, OPEN, Actions, Motion
 from flip_rl.envs.experts.placements import Placement
@@ -21,6 +21,7 @@ RETREAT_HEIGHT = 0.10
 DESCENT_SLACK = 0.005  # m beyond the open fingers' slack around the object, across the closing direction
 DESCENT_ALONG = 0.03  # m from the grasp along the object (the fingers' length direction)
 DESCENT_YAW = 0.15  # rad between the hand's yaw and the grasp's
+PLACE_COLUMN = 0.02  # a held object within this far (m, xy) of its placement is above it (place)
 CLOSING_COMMAND = 0.5  # a gripper command above this is closing on the object (a preshape stays below)
 
 
@@ -109,7 +110,7 @@ def place(
     yaw = yaw0
     if target.align_yaw is not None:
         (narrow_yaw, _), _ = scene.box(name).horizontal_axes()
-        yaw = nearest_symmetric_yaw(yaw0 + (target.align_yaw - narrow_yaw))
+        yaw = reachable_yaw(yaw0 + (target.align_yaw - narrow_yaw), near=yaw0)
     offset = rot_z(yaw) @ offset_local
 
     def eef_for(bottom_z: float) -> np.ndarray:
@@ -120,10 +121,6 @@ def place(
     release[2] = max(release[2], target.min_eef_z)
     obstacles = travel_height(scene, exclude=(name, *exclude_from_travel))
     carry_z = max(eef[2], release[2] + 0.10, obstacles + TRAVEL_CLEARANCE + (eef[2] - scene.box(name).bottom))
-    yield from motion.lift_to(carry_z)
-    carry = release.copy()
-    carry[2] = carry_z
-    yield from motion.move(carry, yaw=yaw, tol=0.012, rot_tol=0.06, max_steps=200)
 
     def live(z: float):  # the object may have slipped in the grasp: aim its *current* origin at the target
         def target_now() -> np.ndarray:
@@ -132,7 +129,22 @@ def place(
 
         return target_now
 
-    yield from motion.move(live(carry_z), tol=0.005, rot_tol=0.06, max_steps=40, speed=0.5, stall=5)
+    over = (
+        float(np.linalg.norm(scene.pos(name)[:2] - target.origin_xy)) < PLACE_COLUMN
+        and abs(nearest_symmetric_yaw(scene.eef_yaw() - yaw, reference=0.0)) < DESCENT_YAW
+        and eef[2] > release[2]
+    )
+    if over:
+        # started above the placement (an expert restarted there): lower from here, not from the carry height
+        motion.yaw = yaw
+        align_z = eef[2]
+    else:
+        yield from motion.lift_to(carry_z)
+        carry = release.copy()
+        carry[2] = carry_z
+        yield from motion.move(carry, yaw=yaw, tol=0.012, rot_tol=0.06, max_steps=200)
+        align_z = carry_z
+    yield from motion.move(live(align_z), tol=0.005, rot_tol=0.06, max_steps=40, speed=0.5, stall=5)
     yield from motion.move(live(release[2]), tol=0.006, rot_tol=0.06, max_steps=100, speed=0.6, stall=6)
     yield from motion.hold(release_wait, release)
     yield from motion.open_gripper()
