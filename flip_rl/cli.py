@@ -136,6 +136,11 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--init-states", required=True, help="the policy's start states, e.g. 0-29 (not eval's)")
     p.add_argument("--per-episode", type=int, default=2, help="takeover states per policy episode")
     p.add_argument("--min-step", type=int, default=10, help="no takeover before this step")
+    p.add_argument(
+        "--window",
+        default="before_lift",
+        help="where takeovers are spread: before_lift (the first lift) or whole_episode (carries too)",
+    )
     p.add_argument("--workers", type=int, default=1, help="env processes (policy episodes and expert runs)")
     _add_config_args(p)
 

@@ -8,10 +8,11 @@ shows (off-centre above the object, pressing on it, an empty grasp) and has lear
 
 1. the policy runs one closed-loop episode from each of ``init_states`` (its training states: never the
    ones a closed-loop figure is reported on), keeping each step's MuJoCo state and fixture poses;
-2. from each episode, ``per_episode`` takeover steps are spread evenly over the steps before any object
-   was lifted (every object within ``lift_tolerance`` of its height at the episode's start) and after
-   ``min_step``: approaches, misses, presses and empty grasps, not carries, which the expert's plan
-   (pick, then place) cannot continue;
+2. from each episode, ``per_episode`` takeover steps are spread evenly after ``min_step`` over a window:
+   ``"before_lift"`` (default), the steps before any object was lifted (every object within
+   ``lift_tolerance`` of its height at the episode's start): approaches, misses, presses and empty grasps;
+   or ``"whole_episode"``, carries and placements too (the experts resume from what the scene shows: an
+   object in the hand is carried on, :mod:`flip_rl.envs.experts.libero_10`);
 3. the task's scripted expert runs from each takeover state (:func:`flip_rl.rollouts.demos.collect_task`
    with ``start_states``); its successful episodes are written as LIBERO demos to ``out``
    (``init_state_id`` = ``START_STATE_BASE`` + a running index; ``takeover_of`` / ``takeover_step`` name
@@ -46,6 +47,7 @@ from flip_rl.io import write_text_atomic
 from flip_rl.rollouts.demos import collect_task
 
 PLAN_FILE = "takeovers.json"
+WINDOWS = ("before_lift", "whole_episode")
 
 
 def first_lift_step(suite: str, task_id: int, states: np.ndarray, tolerance: float = 0.02) -> int:
@@ -74,6 +76,11 @@ def first_lift_step(suite: str, task_id: int, states: np.ndarray, tolerance: flo
         env.close()
 
 
+def check_window(window: str) -> None:
+    if window not in WINDOWS:
+        raise InputError(f"takeover window {window!r}; expected one of {list(WINDOWS)}")
+
+
 def takeover_steps(first_lift: int, per_episode: int, min_step: int = 10) -> list[int]:
     """``per_episode`` steps spread evenly over ``[min_step, first_lift)`` (fewer if it is shorter)."""
     if per_episode < 1:
@@ -92,15 +99,19 @@ def plan_takeovers(
     per_episode: int,
     min_step: int = 10,
     lift_tolerance: float = 0.02,
+    window: str = "before_lift",
 ) -> list[dict[str, Any]]:
     """Policy episodes (init state -> TensorDict[T] with sim state and fixture poses) → takeover records:
-    ``{"takeover_of", "takeover_step", "first_lift", "state", "fixture_pose"}`` (lists, JSON-ready)."""
+    ``{"takeover_of", "takeover_step", "first_lift", "state", "fixture_pose"}`` (lists, JSON-ready), spread
+    over ``window`` (module docstring)."""
+    check_window(window)
     plan = []
     for init in sorted(episodes):
         traj = episodes[init]
         states = traj.get(SIM_STATE).double().numpy()
         lift = first_lift_step(suite, task_id, states, lift_tolerance)
-        for t in takeover_steps(lift, per_episode, min_step):
+        end = lift if window == "before_lift" else len(states)
+        for t in takeover_steps(end, per_episode, min_step):
             plan.append(
                 {
                     "takeover_of": int(init),
@@ -149,8 +160,10 @@ def collect_recovery(
     min_step: int = 10,
     lift_tolerance: float = 0.02,
     workers: int = 1,
+    window: str = "before_lift",
 ) -> dict[str, Any]:
     """The three steps of the module docstring for one task; returns a summary (also ``out/summary.json``)."""
+    check_window(window)
     out = Path(out)
     out.mkdir(parents=True, exist_ok=True)
     suite = cfg.env.suite
@@ -160,11 +173,16 @@ def collect_recovery(
         saved = json.loads(plan_path.read_text())
         if saved.get("task_id") != int(task_id):
             raise InputError(f"{plan_path}: planned for task {saved.get('task_id')}, not {task_id}")
+        if saved.get("window", "before_lift") != window:
+            raise InputError(
+                f"{plan_path}: planned with takeover window {saved.get('window', 'before_lift')!r}, not "
+                f"{window!r} (another --out, or the same --window)"
+            )
         plan = saved["takeovers"]
         policy_results = saved.get("policy_episodes", [])
     else:
         policy_results, kept = run_policy_episodes(cfg, policy_ckpt, suite, task_id, init_states, workers)
-        plan = plan_takeovers(suite, task_id, kept, per_episode, min_step, lift_tolerance)
+        plan = plan_takeovers(suite, task_id, kept, per_episode, min_step, lift_tolerance, window)
         record = {
             "task_id": int(task_id),
             "policy": str(policy_ckpt),
@@ -172,6 +190,7 @@ def collect_recovery(
             "per_episode": int(per_episode),
             "min_step": int(min_step),
             "lift_tolerance": float(lift_tolerance),
+            "window": window,
             "policy_episodes": policy_results,
             "takeovers": plan,
         }
@@ -232,6 +251,7 @@ def cli_recover(args: argparse.Namespace) -> int:
             per_episode=args.per_episode,
             min_step=args.min_step,
             workers=args.workers,
+            window=args.window,
         )
         print(
             f"[recover] task {task_id}: policy {summary['policy_success']}; {summary['takeovers']} takeovers, "

@@ -5,14 +5,16 @@ from __future__ import annotations
 import h5py
 import numpy as np
 import pytest
+import torch
 from libero.libero.envs.env_wrapper import ControlEnv
+from tensordict import TensorDict
 
 from flip_rl.config import CollectConfig, EnvConfig
 from flip_rl.data.schema import FIXTURE_POSE, SIM_STATE
 from flip_rl.envs.libero import START_STATE_BASE, make_libero_env
 from flip_rl.errors import InputError
 from flip_rl.rollouts.demos import collect_task
-from flip_rl.rollouts.recovery import first_lift_step, parse_ids, takeover_steps
+from flip_rl.rollouts.recovery import first_lift_step, parse_ids, plan_takeovers, takeover_steps
 
 from .stand_in_expert import DescendingExpert
 
@@ -71,22 +73,46 @@ def test_a_registered_start_state_is_loaded_exactly():
 
 
 def test_first_lift_step_finds_the_first_raised_object():
+    states, _ = _states_after_steps(6)
+    assert first_lift_step("libero_10", 0, states) == len(states)  # nothing lifted in 6 steps
+    lifted = _raise_first_object(states, from_step=3)
+    assert first_lift_step("libero_10", 0, lifted) == 3
+    assert first_lift_step("libero_10", 0, lifted, tolerance=0.1) == len(states)
+
+
+def test_takeovers_spread_before_the_lift_or_over_the_whole_episode():
+    states, poses = _states_after_steps(40)
+    traj = TensorDict(
+        {SIM_STATE: torch.as_tensor(states), FIXTURE_POSE: torch.as_tensor(poses)}, batch_size=[len(states)]
+    )
+    before = plan_takeovers("libero_10", 0, {3: traj}, per_episode=2, min_step=10)
+    whole = plan_takeovers("libero_10", 0, {3: traj}, per_episode=2, min_step=10, window="whole_episode")
+    assert [p["takeover_step"] for p in before] == takeover_steps(len(states), 2, 10)  # nothing lifted
+    assert [p["takeover_step"] for p in whole] == takeover_steps(len(states), 2, 10)
+    lifted = _raise_first_object(states, from_step=20)
+    traj.set(SIM_STATE, torch.as_tensor(lifted))
+    before = plan_takeovers("libero_10", 0, {3: traj}, per_episode=2, min_step=10)
+    whole = plan_takeovers("libero_10", 0, {3: traj}, per_episode=2, min_step=10, window="whole_episode")
+    assert max(p["takeover_step"] for p in before) < 20 <= max(p["takeover_step"] for p in whole)
+    assert whole[0]["state"] == lifted[whole[0]["takeover_step"]].tolist() and whole[0]["takeover_of"] == 3
+    with pytest.raises(InputError, match="takeover window 'carry'"):
+        plan_takeovers("libero_10", 0, {3: traj}, per_episode=2, window="carry")
+
+
+def _raise_first_object(states: np.ndarray, from_step: int, dz: float = 0.05) -> np.ndarray:
+    """``states`` with task 0's first object raised ``dz`` m from ``from_step`` on."""
     from flip_rl.envs.experts.rollout import make_state_env
     from flip_rl.envs.experts.scene import Scene
 
-    states, _ = _states_after_steps(6)
     env = make_state_env("libero_10", 0)
     env.reset()
     scene = Scene(env)
-    name = scene.objects()[0]
-    body = scene.body_id(name)
+    body = scene.body_id(scene.objects()[0])
     qpos_z = int(env.sim.model.jnt_qposadr[env.sim.model.body_jntadr[body]]) + 2  # free joint: x, y, z
     env.close()
-    assert first_lift_step("libero_10", 0, states) == len(states)  # nothing lifted in 6 steps
     lifted = states.copy()
-    lifted[3:, 1 + qpos_z] += 0.05  # the flattened state is [time, qpos, qvel]
-    assert first_lift_step("libero_10", 0, lifted) == 3
-    assert first_lift_step("libero_10", 0, lifted, tolerance=0.1) == len(states)
+    lifted[from_step:, 1 + qpos_z] += dz  # the flattened state is [time, qpos, qvel]
+    return lifted
 
 
 class StepExpert(DescendingExpert):
