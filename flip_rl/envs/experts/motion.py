@@ -113,11 +113,10 @@ class Motion:
         robosuite's Panda gripper integrates ``sign(action)`` by 0.01 per substep into a command
         ``c`` in [-1, 1] (0.25 per env step); the opening width is ``0.04·(1 − c)``.
         """
-        gripper = self.scene.task_env.robots[0].gripper
         target = 1.0 - min(max(width, 0.0), GRIPPER.max_opening) / 0.04
         self.grip = CLOSE
         for _ in range(max_steps):
-            if float(gripper.current_action[1]) >= target - 0.125:
+            if self.scene.gripper_command() >= target - 0.125:
                 break
             yield self.action(self.scene.eef_pos())
         self.grip = 0.0

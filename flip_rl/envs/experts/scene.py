@@ -107,8 +107,9 @@ class Scene:
         return float(q[0] - q[1])
 
     def gripper_command(self) -> float:
-        """robosuite's integrated gripper command, -1 (open) .. +1 (closed); it moves 0.25 per env step."""
-        return float(self.task_env.robots[0].gripper.current_action[1])
+        """robosuite's integrated gripper command, -1 (open) .. +1 (closed); it moves 0.25 per env step (0 after
+        a reset, before the first step makes it two-sided)."""
+        return float(self.task_env.robots[0].gripper.current_action[-1])
 
     def holds(self, name: str) -> bool:
         """True if both finger pads touch object ``name`` (robosuite's grasp test)."""
