@@ -389,3 +389,18 @@ def test_a_row_or_agent_without_world_model_plans_is_refused(tmp_path):
     )
     assert started == []
     check_compare_oracle(copy.deepcopy(_cfg(compare=False)))  # off: nothing to check
+
+
+@pytest.mark.parametrize("continuation", ["restart", "lockstep"])
+def test_the_oracle_planner_continues_as_the_config_says(continuation):
+    from types import SimpleNamespace
+
+    from flip_rl.evaluation.plan_compare import make_oracle_planner
+
+    cfg = FlipConfig()
+    cfg.eval.oracle_continuation = continuation
+    planner = make_oracle_planner(cfg, SimpleNamespace(image_size=32, plan_horizon=4))
+    assert planner.continuation == continuation and planner.config.continuation == continuation
+    cfg.eval.oracle_continuation = "replay"
+    with pytest.raises(InputError, match="continuation='replay'"):
+        make_oracle_planner(cfg, SimpleNamespace(image_size=32, plan_horizon=4))
