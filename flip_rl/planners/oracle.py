@@ -356,8 +356,8 @@ def check_oracle_tasks(
     """Refuse oracle plans (an oracle ladder row, or ``eval.compare_oracle``) for a task whose expert cannot
     be restarted mid-episode.
 
-    The oracle (:class:`OraclePlanner`) forks the expert at each replanning state by starting a fresh
-    one at the episode's first state and replaying the recorded states: that takes a
+    The oracle (:class:`OraclePlanner`) starts a fresh expert at each replanning state (or, ``lockstep``, at
+    the episode's first state and replays the recorded states): that takes a
     :class:`~flip_rl.envs.experts.plan_expert.PlanExpert`, whose plan is a generator driven by the scene it
     reads. All ten LIBERO-10 experts are (``SkillSequenceExpert``), so on LIBERO-10 every task passes; a
     suite or task without a scripted expert, or with another kind of expert, raises :class:`InputError`."""
