@@ -77,15 +77,17 @@ def first_lift_step(suite: str, task_id: int, states: np.ndarray, tolerance: flo
 
 
 def check_window(window: str) -> None:
+    """Refuse a takeover window that is not one of ``WINDOWS``, naming it."""
     if window not in WINDOWS:
         raise InputError(f"takeover window {window!r}; expected one of {list(WINDOWS)}")
 
 
-def takeover_steps(first_lift: int, per_episode: int, min_step: int = 10) -> list[int]:
-    """``per_episode`` steps spread evenly over ``[min_step, first_lift)`` (fewer if it is shorter)."""
+def takeover_steps(end: int, per_episode: int, min_step: int = 10) -> list[int]:
+    """``per_episode`` steps spread evenly over ``[min_step, end)`` (fewer if it is shorter); ``end`` is the
+    first lift or the episode's length (the takeover window)."""
     if per_episode < 1:
         raise InputError(f"per_episode={per_episode}: expected >= 1")
-    last = first_lift - 1
+    last = end - 1
     if last < min_step:
         return []
     span = np.linspace(min_step, last, per_episode + 2)[1:-1] if per_episode > 1 else [(min_step + last) / 2]

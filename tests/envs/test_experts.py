@@ -96,7 +96,11 @@ def test_rotation_helpers():
 
 
 def test_reachable_yaw_takes_the_smaller_turn_while_the_wrist_allows_it():
-    from flip_rl.envs.experts.controller import HOME_YAW, YAW_MARGIN, reachable_yaw
+    from flip_rl.envs.experts.controller import HOME_YAW, YAW_MARGIN, reachable_yaw, yaw_gap
+
+    assert yaw_gap(0.1, np.pi - 0.05) == pytest.approx(0.15) and yaw_gap(1.0, 1.0 + np.pi) == pytest.approx(
+        0.0
+    )
 
     assert reachable_yaw(np.pi - 0.05, near=0.1) == pytest.approx(-0.05)  # not a 3-rad turn of the hand
     assert reachable_yaw(-0.05, near=3.0) == pytest.approx(np.pi - 0.05)

@@ -63,10 +63,15 @@ def nearest_symmetric_yaw(yaw: float, reference: float = HOME_YAW) -> float:
     return reference + (yaw - reference + np.pi / 2) % np.pi - np.pi / 2
 
 
+def yaw_gap(a: float, b: float) -> float:
+    """|a − b| modulo π (rad, 0 .. π/2): how far the symmetric gripper must turn from yaw ``b`` to ``a``."""
+    return float(abs(nearest_symmetric_yaw(a - b, reference=0.0)))
+
+
 def reachable_yaw(yaw: float, near: float, margin: float = YAW_MARGIN) -> float:
     """The yaw equivalent to ``yaw`` modulo π nearest ``near`` (the smallest turn from there), if it lies
     within 90° + ``margin`` of ``HOME_YAW``; else :func:`nearest_symmetric_yaw` of ``yaw``."""
-    turned = near + (yaw - near + np.pi / 2) % np.pi - np.pi / 2
+    turned = nearest_symmetric_yaw(yaw, reference=near)
     if abs(turned - HOME_YAW) <= np.pi / 2 + margin:
         return float(turned)
     return float(nearest_symmetric_yaw(yaw))

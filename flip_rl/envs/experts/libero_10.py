@@ -32,9 +32,6 @@ class Skill:
     run: Run
     done: Callable[[Scene], bool] | None = None
 
-    def __call__(self, motion: Motion) -> Actions:
-        return self.run(motion)
-
 
 def placed(name: str) -> Callable[[Scene], bool]:
     """Done test of a skill that puts ``name`` somewhere: the task's goal about it holds and it is released."""

@@ -30,7 +30,8 @@ class Motion:
         self.scene = scene
         self.controller = controller or EndEffectorController()
         self.controller.reset()
-        self.yaw = reachable_yaw(scene.eef_yaw(), near=scene.eef_yaw())  # the hand's own, where reachable
+        hand_yaw = scene.eef_yaw()
+        self.yaw = reachable_yaw(hand_yaw, near=hand_yaw)  # the hand's own yaw, where reachable
         self.grip = OPEN
         self.steps = 0
         self.tilt: np.ndarray | None = None  # optional extra rotation (3, 3) applied after the down pose

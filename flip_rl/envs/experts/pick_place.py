@@ -7,7 +7,7 @@ from collections.abc import Callable
 
 import numpy as np
 
-from flip_rl.envs.experts.controller import nearest_symmetric_yaw, reachable_yaw, rot_z
+from flip_rl.envs.experts.controller import reachable_yaw, rot_z, yaw_gap
 from flip_rl.envs.experts.grasps import PRE_OPEN_MARGIN, Grasp, box_grasp
 from flip_rl.envs.experts.motion import CLOSE, OPEN, Actions, Motion
 from flip_rl.envs.experts.placements import Placement
@@ -47,7 +47,7 @@ def in_descent(scene: Scene, grasp: Grasp) -> bool:
         slack = max(width - grasp.width, 0.0) / 2
     else:
         slack = grasp.width / 2 if width > grasp.width / 2 else -1.0
-    turned = abs(nearest_symmetric_yaw(scene.eef_yaw() - grasp.yaw, reference=0.0)) < DESCENT_YAW
+    turned = yaw_gap(scene.eef_yaw(), grasp.yaw) < DESCENT_YAW
     below = grasp.pos[2] - 0.01 <= eef[2] <= grasp.pos[2] + APPROACH_HEIGHT - 0.01
     return below and turned and across <= slack + DESCENT_SLACK and along <= DESCENT_ALONG
 
@@ -131,7 +131,7 @@ def place(
 
     over = (
         float(np.linalg.norm(scene.pos(name)[:2] - target.origin_xy)) < PLACE_COLUMN
-        and abs(nearest_symmetric_yaw(scene.eef_yaw() - yaw, reference=0.0)) < DESCENT_YAW
+        and yaw_gap(scene.eef_yaw(), yaw) < DESCENT_YAW
         and eef[2] > release[2]
     )
     if over:
